@@ -1,0 +1,162 @@
+"""Sections of a particles case: ``[terrain]``, ``[release]``, ``[particles]``, ``[check]``, ``[output]``.
+
+Later cases (runs, conversions, decks) add their own sections and reuse these. Every key, its unit and
+default is documented in ``docs/case-files.md`` (generated from these declarations by
+``python -m dampm_kratos.config.docs``).
+"""
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+from ..errors import InputError
+from .schema import Section, apply_overrides, config_hash, key, read_toml
+
+SAMPLINGS = ("lattice", "jitter", "halton", "sobol", "gradient")
+
+
+@dataclasses.dataclass
+class TerrainSection(Section):
+    path: Path = key(doc="DTM raster: GeoTIFF or ESRI ASCII grid", kind="path")
+    crs: str | None = key(None, doc="CRS for a raster that has none (e.g. 'EPSG:31287'); else taken from the release file", kind="str")
+    bbox: list | None = key(None, doc="crop to [xmin, ymin, xmax, ymax] in map coordinates", kind="floats", dim="length", length=4)
+    window: list | None = key(None, doc="crop to a pixel window [col_off, row_off, width, height]", kind="ints", length=4)
+    nodata: str = key("error", doc="nodata inside the domain: 'error', or fill it from the 'nearest' valid node", kind="str",
+                      choices=("error", "nearest"))
+    reproject: str | None = key(None, doc="reproject the DTM to this metric CRS ('EPSG:xxxx' or 'utm'); needed for a geographic DTM", kind="str")
+
+    def validate(self, *, name, file=None):
+        if self.bbox is not None and self.window is not None:
+            raise InputError("give either a bbox or a window, not both", file=file, field=f"{name}.bbox")
+        if self.bbox is not None and not (self.bbox[0] < self.bbox[2] and self.bbox[1] < self.bbox[3]):
+            raise InputError(f"bbox {self.bbox} must be [xmin, ymin, xmax, ymax] with xmin < xmax and ymin < ymax",
+                             file=file, field=f"{name}.bbox")
+        if self.window is not None and (min(self.window[:2]) < 0 or min(self.window[2:]) < 2):
+            raise InputError(f"window {self.window} needs offsets >= 0 and a size of at least 2x2 pixels",
+                             file=file, field=f"{name}.window")
+
+
+@dataclasses.dataclass
+class ReleaseSection(Section):
+    path: Path | None = key(None, doc="release file: polygons (.shp, .geojson) or raster (mask, thickness or surface)", kind="path")
+    kind: str = key("auto", doc="how to read 'path': auto (from the extension), polygons, mask, thickness, surface, or expression",
+                    kind="str", choices=("auto", "polygons", "mask", "thickness", "surface", "expression"))
+    thickness: float | None = key(None, doc="constant thickness for polygons or a mask", dim="length", lo=0.0, lo_open=True)
+    thickness_attribute: str = key("thickness", doc="polygon attribute holding the thickness [m] when no constant is given", kind="str")
+    expression: str | None = key(None, doc="analytic thickness h(x, y) [m] (kind = 'expression'); see docs/case-files.md", kind="str")
+    direction: str = key("vertical", doc="the given thickness is 'vertical' or 'slope_normal' (the vertical one is stored)",
+                         kind="str", choices=("vertical", "slope_normal"))
+    clip: bool = key(False, doc="clip a release that lies partly outside the DTM instead of refusing it", kind="bool")
+    reproject: bool = key(False, doc="reproject polygons given in another CRS than the DTM's", kind="bool")
+    crs: str | None = key(None, doc="CRS of a release file that has none (defaults to the DTM's)", kind="str")
+    interpolate: bool = key(False, doc="for an expression: interpolate nodal values bilinearly (as for rasters) instead of evaluating it at each particle", kind="bool")
+
+    def validate(self, *, name, file=None):
+        if self.kind == "expression" and not self.expression:
+            raise InputError("kind = 'expression' needs an expression", file=file, field=f"{name}.expression",
+                             fix="add expression = \"1 + 0.5*sin(x/10)\" (metres)")
+        if self.expression and self.kind not in ("expression", "auto"):
+            raise InputError(f"an expression was given but kind = '{self.kind}'", file=file, field=f"{name}.kind",
+                             fix="set kind = 'expression' or remove the expression")
+        if self.path is None and not self.expression:
+            raise InputError("a release needs a file (path) or an expression", file=file, field=f"{name}.path",
+                             fix="add path = \"REL/rel.shp\" or expression = \"...\"")
+
+
+@dataclasses.dataclass
+class ParticlesSection(Section):
+    n: int | None = key(None, doc="number of depth-averaged particles (columns) N_p", kind="int", lo=1)
+    spacing: float | None = key(None, doc="particle spacing instead of n", dim="length", lo=0.0, lo_open=True)
+    sampling: str = key("lattice", doc="lattice (default), jitter (stratified), halton, sobol, or gradient (refined where |grad Z| is large)",
+                        kind="str", choices=SAMPLINGS)
+    seed: int = key(0, doc="seed of the random and low-discrepancy samplings", kind="int", lo=0)
+    mass: str = key("equal_area", doc="equal_area: each column its own footprint; equal_mass: the paper's even split of mass and volume",
+                    kind="str", choices=("equal_area", "equal_mass"))
+    density: float = key(1000.0, doc="material density", dim="density", lo=0.0, lo_open=True)
+    velocity: list = key([0.0, 0.0], doc="initial velocity [ux, uy]", kind="floats", dim="speed", length=2)
+    velocity_field: list | None = key(None, doc="initial velocity as two formulas of x, y (m/s), instead of 'velocity'", kind="strs", length=2)
+    material_id: int = key(0, doc="material id of these particles", kind="int", lo=0)
+    earth_pressure: float = key(1.0, doc="earth-pressure coefficient K of the initial depth-integrated stress", lo=0.0)
+    refine_slope: float = key(0.6108652381980153, doc="gradient sampling: refine where the slope exceeds this", dim="angle", lo=0.0, hi=1.5707963267948966)
+    refine_factor: int = key(2, doc="gradient sampling: split each refined cell into factor x factor particles", kind="int", lo=2, hi=8)
+    max_memory_fraction: float = key(0.8, doc="refuse an N_p whose estimated memory exceeds this fraction of the available memory", lo=0.0, lo_open=True, hi=1.0)
+
+    def validate(self, *, name, file=None):
+        if self.n is None and self.spacing is None:
+            raise InputError("give the number of particles n or their spacing", file=file, field=f"{name}.n",
+                             fix="add n = 100000 under [particles] or pass --n 100000")
+        if self.n is not None and self.spacing is not None:
+            raise InputError("give either n or spacing, not both", file=file, field=f"{name}.spacing")
+
+
+@dataclasses.dataclass
+class CheckSection(Section):
+    tolerance: float = key(0.02, doc="largest relative error of total volume and mass against the input data", lo=0.0)
+    exact_tolerance: float = key(0.02, doc="largest relative error against the exact integral (analytic or polygon thickness)", lo=0.0)
+
+
+@dataclasses.dataclass
+class OutputSection(Section):
+    path: Path | None = key(None, doc="particle file to write (.h5); the other formats go beside it", kind="path")
+    formats: list = key(["h5", "png"], doc="any of h5, csv, json, vtu, png", kind="strs")
+    float_format: str = key("%.10g", doc="number format of CSV output", kind="str")
+
+    def validate(self, *, name, file=None):
+        for f in self.formats:
+            if f not in ("h5", "csv", "json", "vtu", "png"):
+                raise InputError(f"unknown output format '{f}'", file=file, field=f"{name}.formats",
+                                 fix="choose from h5, csv, json, vtu, png")
+
+
+@dataclasses.dataclass
+class ParticlesCase:
+    """A validated particles case.
+
+    Attributes
+    ----------
+    terrain, release, particles, check, output : Section
+    source : Path or None
+        The case file, if any.
+    overrides : list of str
+        The ``--set`` overrides applied, recorded in every output.
+    """
+
+    terrain: TerrainSection
+    release: ReleaseSection
+    particles: ParticlesSection
+    check: CheckSection
+    output: OutputSection
+    source: Path | None = None
+    overrides: list = dataclasses.field(default_factory=list)
+
+    SECTIONS = {"terrain": TerrainSection, "release": ReleaseSection, "particles": ParticlesSection,
+                "check": CheckSection, "output": OutputSection}
+    OPTIONAL = ("check", "output")
+
+    @classmethod
+    def from_dict(cls, data: dict, *, file=None, base=None, overrides=()):
+        data = apply_overrides(dict(data), overrides)
+        allowed = set(cls.SECTIONS) | set(getattr(cls, "EXTRA_SECTIONS", ()))
+        for name in data:
+            if name not in allowed:
+                from .schema import _suggest
+                raise InputError(f"unknown section [{name}]", file=file, field=name, fix=_suggest(name, sorted(allowed)))
+        base = Path(base) if base is not None else (Path(file).resolve().parent if file else Path.cwd())
+        sections = {}
+        for name, sec in cls.SECTIONS.items():
+            if name not in data and name not in cls.OPTIONAL:
+                raise InputError(f"missing section [{name}]", file=file, field=name)
+            sections[name] = sec.from_dict(data.get(name, {}), name=name, file=file, base=base)
+        return cls(**sections, source=Path(file).resolve() if file else None, overrides=list(overrides))
+
+    @classmethod
+    def load(cls, path, overrides=()):
+        """Load and validate a case file, applying ``--set`` overrides."""
+        return cls.from_dict(read_toml(path), file=path, overrides=overrides)
+
+    def resolved(self) -> dict:
+        """The resolved configuration: every key with its SI value or default."""
+        return {name: getattr(self, name).to_dict() for name in self.SECTIONS}
+
+    def hash(self) -> str:
+        return config_hash(self.resolved())

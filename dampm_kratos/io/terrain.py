@@ -1,0 +1,295 @@
+"""Terrain: the DTM read once, checked, and held in one typed object.
+
+Grid convention (the one place it is stated)
+--------------------------------------------
+Grid **nodes sit at pixel centres**. Arrays are indexed ``[j, i]`` with ``i`` along x (east) and ``j``
+along y (**north**, i.e. rows are flipped from the raster's north-up order so that ``j = 0`` is the
+southernmost row). Node ``(j, i)`` is at ``x = x0 + i*dx``, ``y = y0 + j*dy``. The footprint of the
+domain is the union of the pixels, ``[x0 - dx/2, x0 + (nx - 1/2) dx] x [y0 - dy/2, y0 + (ny - 1/2) dy]``.
+Cells may be rectangular (``dx != dy``).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+
+
+@dataclasses.dataclass
+class Terrain:
+    """The computational domain Ω and topography Z (paper, Algorithm 1).
+
+    Attributes
+    ----------
+    z : ndarray, shape (ny, nx), m
+        Elevation at the nodes.
+    x0, y0 : float, m
+        Map coordinates of node (0, 0), the centre of the south-west pixel.
+    dx, dy : float, m
+        Node spacing (pixel size) along x and y.
+    crs : rasterio.crs.CRS
+        Projected, metric CRS.
+    path : Path or None
+        File the terrain was read from.
+    dzdx, dzdy : ndarray, shape (ny, nx)
+        Gradient ∇Z by central differences (one-sided at the edges).
+    """
+
+    z: np.ndarray
+    x0: float
+    y0: float
+    dx: float
+    dy: float
+    crs: object
+    path: Path | None = None
+    dzdx: np.ndarray = dataclasses.field(init=False, repr=False)
+    dzdy: np.ndarray = dataclasses.field(init=False, repr=False)
+
+    def __post_init__(self):
+        self.z = np.ascontiguousarray(self.z, dtype=np.float64)
+        if self.z.ndim != 2 or min(self.z.shape) < 2:
+            raise InputError(f"terrain must be a 2D grid of at least 2x2 nodes, got shape {self.z.shape}",
+                             file=self.path)
+        self.dzdy, self.dzdx = np.gradient(self.z, self.dy, self.dx)
+
+    @property
+    def shape(self):
+        return self.z.shape
+
+    @property
+    def nx(self):
+        return self.z.shape[1]
+
+    @property
+    def ny(self):
+        return self.z.shape[0]
+
+    @property
+    def slope(self) -> np.ndarray:
+        """Slope angle atan|∇Z| [rad], shape (ny, nx)."""
+        return np.arctan(np.hypot(self.dzdx, self.dzdy))
+
+    @property
+    def x(self) -> np.ndarray:
+        return self.x0 + self.dx * np.arange(self.nx)
+
+    @property
+    def y(self) -> np.ndarray:
+        return self.y0 + self.dy * np.arange(self.ny)
+
+    @property
+    def footprint(self) -> tuple[float, float, float, float]:
+        """(xmin, ymin, xmax, ymax) of the pixels' union [m]."""
+        return (self.x0 - 0.5 * self.dx, self.y0 - 0.5 * self.dy,
+                self.x0 + (self.nx - 0.5) * self.dx, self.y0 + (self.ny - 0.5) * self.dy)
+
+    @property
+    def transform(self):
+        """North-up affine transform of the grid as a raster (rasterio convention)."""
+        from affine import Affine
+        xmin, _, _, ymax = self.footprint
+        return Affine(self.dx, 0.0, xmin, 0.0, -self.dy, ymax)
+
+    @property
+    def pixel_area(self) -> float:
+        return self.dx * self.dy
+
+    def interpolate(self, field: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Bilinear interpolation of a nodal field at points (the solver's linear basis)."""
+        from ..kernels.interp import bilinear
+        return bilinear(field, x, y, x0=self.x0, y0=self.y0, dx=self.dx, dy=self.dy)
+
+    @classmethod
+    def from_function(cls, f, *, nx: int, ny: int, dx: float = 1.0, dy: float | None = None,
+                      x0: float | None = None, y0: float | None = None, crs="EPSG:32632"):
+        """Terrain from an analytic elevation ``f(x, y)``; by default the footprint starts at (0, 0)."""
+        from rasterio.crs import CRS
+        dy = dx if dy is None else dy
+        x0 = 0.5 * dx if x0 is None else x0
+        y0 = 0.5 * dy if y0 is None else y0
+        X, Y = np.meshgrid(x0 + dx * np.arange(nx), y0 + dy * np.arange(ny))
+        return cls(np.asarray(f(X, Y), dtype=float) * np.ones_like(X), x0, y0, dx, dy, CRS.from_user_input(crs))
+
+
+def _open_raster(path):
+    import rasterio
+    from rasterio.errors import RasterioIOError
+    path = Path(path)
+    if not path.exists():
+        raise InputError("file not found", file=path, fix="check the path")
+    try:
+        return rasterio.open(path)
+    except RasterioIOError as exc:
+        raise InputError(f"not a raster that GDAL can read ({exc})", file=path,
+                         fix="give a GeoTIFF (.tif) or an ESRI ASCII grid (.asc)") from None
+
+
+def parse_crs(text, *, field, file=None):
+    """A CRS from user text ('EPSG:31287', WKT, PROJ string), with a clear error."""
+    from rasterio.crs import CRS
+    from rasterio.errors import CRSError
+    try:
+        return CRS.from_user_input(text)
+    except CRSError as exc:
+        raise InputError(f"cannot read the CRS {text!r} ({exc})", file=file, field=field,
+                         fix="write it as 'EPSG:<code>'") from None
+
+
+def read_raster_band(path, *, field: str):
+    """Read band 1 of a raster with its nodata mask, north-up checked.
+
+    Returns
+    -------
+    data : ndarray, shape (rows, cols), float64 (north-up order, as in the file)
+    valid : ndarray of bool, same shape
+    src_meta : dict with ``transform``, ``crs``, ``dtype``
+    """
+    with _open_raster(path) as src:
+        _check_orientation(src.transform, path)
+        data = src.read(1, masked=True)
+        valid = ~np.ma.getmaskarray(data)
+        arr = np.asarray(data.filled(np.nan), dtype=np.float64)
+        valid &= np.isfinite(arr)
+        return arr, valid, dict(transform=src.transform, crs=src.crs, dtype=src.dtypes[0])
+
+
+def _check_orientation(t, path):
+    if t.b != 0.0 or t.d != 0.0:
+        raise InputError(f"the raster is rotated or sheared (transform terms b={t.b}, d={t.d})", file=path,
+                         field="transform", fix="warp it to a north-up grid first: gdalwarp -of GTiff IN OUT")
+    if t.e >= 0.0 or t.a <= 0.0:
+        raise InputError(f"the raster is not north-up (pixel size x={t.a}, y={t.e}; y must be negative)", file=path,
+                         field="transform", fix="flip it to north-up: gdalwarp -of GTiff IN OUT")
+
+
+def read_terrain(path, *, crs=None, bbox=None, window=None, nodata: str = "error", reproject=None) -> Terrain:
+    """Read a DTM (GeoTIFF or ESRI ASCII grid) into a checked :class:`Terrain`.
+
+    Parameters
+    ----------
+    path : path
+        The raster.
+    crs : str or CRS, optional
+        CRS to use when the raster has none (an ESRI ASCII grid without ``.prj``).
+    bbox : (xmin, ymin, xmax, ymax), optional, m
+        Crop to the pixels that intersect this box (map coordinates).
+    window : (col_off, row_off, width, height), optional
+        Crop to a pixel window (raster row order, row 0 at the top).
+    nodata : {'error', 'nearest'}
+        What to do with nodata nodes inside the domain.
+    reproject : str, optional
+        Metric CRS to reproject to ('EPSG:xxxx', or 'utm' for the UTM zone of the raster's centre).
+        Required for a geographic (degree) DTM.
+    """
+    import rasterio
+    from rasterio.windows import Window, from_bounds
+
+    path = Path(path)
+    with _open_raster(path) as src:
+        src_crs = src.crs
+        if src_crs is None:
+            if crs is None:
+                raise InputError("the raster has no CRS", file=path, field="crs",
+                                 fix="give one with --crs EPSG:<code> (terrain.crs), or a release file with a .prj")
+            src_crs = parse_crs(crs, field="terrain.crs") if not hasattr(crs, "to_wkt") else crs
+        if src.count < 1:
+            raise InputError("the raster has no band", file=path)
+        _check_orientation(src.transform, path)
+        if src_crs.is_geographic and not reproject:
+            raise InputError(f"the DTM is in a geographic CRS ({src_crs.to_string()}, degrees); the solver needs metres",
+                             file=path, field="crs",
+                             fix="reproject it: set terrain.reproject = 'utm' (or 'EPSG:<metric code>'), "
+                                 "or run gdalwarp -t_srs EPSG:<code> IN OUT")
+        if reproject:
+            arr, valid, transform, dst_crs = _reproject(src, src_crs, reproject, path)
+        else:
+            arr = src.read(1, masked=True)
+            valid = ~np.ma.getmaskarray(arr)
+            arr = np.asarray(arr.filled(np.nan), dtype=np.float64)
+            transform, dst_crs = src.transform, src_crs
+    rows, cols = arr.shape
+    if window is not None:
+        c0, r0, w, h = (int(v) for v in window)
+        if c0 + w > cols or r0 + h > rows:
+            raise InputError(f"window {list(window)} reaches beyond the raster ({cols} x {rows} pixels)", file=path,
+                             field="terrain.window", fix=f"keep col_off + width <= {cols} and row_off + height <= {rows}")
+    elif bbox is not None:
+        win = from_bounds(*bbox, transform=transform)
+        c0 = max(0, math.floor(win.col_off + 1e-9))
+        r0 = max(0, math.floor(win.row_off + 1e-9))
+        c1 = min(cols, math.ceil(win.col_off + win.width - 1e-9))
+        r1 = min(rows, math.ceil(win.row_off + win.height - 1e-9))
+        if c1 - c0 < 2 or r1 - r0 < 2:
+            west, south, east, north = rasterio.transform.array_bounds(rows, cols, transform)
+            raise InputError(f"bbox {list(bbox)} does not overlap the DTM by 2x2 pixels (DTM bounds "
+                             f"[{west:.2f}, {south:.2f}, {east:.2f}, {north:.2f}])",
+                             file=path, field="terrain.bbox", fix="give the bbox in the DTM's map coordinates")
+        w, h = c1 - c0, r1 - r0
+    else:
+        c0, r0, w, h = 0, 0, cols, rows
+    arr = arr[r0:r0 + h, c0:c0 + w]
+    valid = valid[r0:r0 + h, c0:c0 + w] & np.isfinite(arr)
+    transform = transform * transform.translation(c0, r0)
+    if not valid.all():
+        bad = np.argwhere(~valid)
+        if nodata != "nearest":
+            rr, cc = bad[0]
+            xb, yb = transform * (cc + 0.5, rr + 0.5)
+            raise InputError(f"{len(bad)} nodata nodes inside the domain (first at x={xb:.2f}, y={yb:.2f})", file=path,
+                             field="nodata", fix="crop the domain (terrain.bbox / --bbox) to valid data, or fill with "
+                                                 "terrain.nodata = 'nearest' (--set terrain.nodata=nearest)")
+        if not valid.any():
+            raise InputError("the domain holds no valid elevation", file=path, field="nodata")
+        from scipy.ndimage import distance_transform_edt
+        idx = distance_transform_edt(~valid, return_distances=False, return_indices=True)
+        arr = arr[tuple(idx)]
+    dx, dy = transform.a, -transform.e
+    xmin, ymax = transform.c, transform.f
+    z = np.ascontiguousarray(arr[::-1])
+    return Terrain(z, xmin + 0.5 * dx, ymax - (h - 0.5) * dy, dx, dy, dst_crs, path)
+
+
+def _reproject(src, src_crs, target, path):
+    from rasterio.crs import CRS
+    from rasterio.warp import Resampling, calculate_default_transform, reproject, transform as warp_transform
+    if str(target).lower() == "utm":
+        cx = 0.5 * (src.bounds.left + src.bounds.right)
+        cy = 0.5 * (src.bounds.bottom + src.bounds.top)
+        lon, lat = warp_transform(src_crs, CRS.from_epsg(4326), [cx], [cy])
+        zone = int((lon[0] + 180) // 6) + 1
+        dst_crs = CRS.from_epsg((32600 if lat[0] >= 0 else 32700) + zone)
+    else:
+        dst_crs = parse_crs(target, field="terrain.reproject", file=path)
+    if dst_crs.is_geographic:
+        raise InputError(f"cannot reproject to {dst_crs.to_string()}: it is geographic too", file=path,
+                         field="terrain.reproject", fix="name a projected CRS such as a UTM zone ('utm')")
+    transform, width, height = calculate_default_transform(src_crs, dst_crs, src.width, src.height, *src.bounds)
+    # square pixels of the same ground size as the transformed ones
+    res = min(abs(transform.a), abs(transform.e))
+    transform, width, height = calculate_default_transform(src_crs, dst_crs, src.width, src.height, *src.bounds,
+                                                           resolution=res)
+    data = src.read(1).astype(np.float64)
+    nod = src.nodata
+    out = np.full((height, width), np.nan)
+    reproject(data, out, src_transform=src.transform, src_crs=src_crs, dst_transform=transform, dst_crs=dst_crs,
+              src_nodata=nod, dst_nodata=np.nan, resampling=Resampling.bilinear)
+    return out, np.isfinite(out), transform, dst_crs
+
+
+def write_geotiff(path, terrain: Terrain, field: np.ndarray, *, nodata: float | None = None, description: str = "") -> None:
+    """Write a nodal field (shape (ny, nx), y-ascending) as a GeoTIFF in the terrain's CRS, atomically."""
+    import rasterio
+    from .atomic import atomic_path
+    field = np.asarray(field, dtype=np.float64)
+    if field.shape != terrain.shape:
+        raise ValueError(f"field shape {field.shape} != terrain shape {terrain.shape}")
+    with atomic_path(path) as tmp:
+        with rasterio.open(tmp, "w", driver="GTiff", width=terrain.nx, height=terrain.ny, count=1, dtype="float64",
+                           crs=terrain.crs, transform=terrain.transform, nodata=nodata, compress="deflate") as dst:
+            dst.write(field[::-1], 1)
+            if description:
+                dst.set_band_description(1, description)

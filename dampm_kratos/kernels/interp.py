@@ -1,0 +1,79 @@
+"""Bilinear interpolation of nodal fields at points: the linear (tent) basis of the solver's grid.
+
+Two implementations with one signature: :func:`bilinear_reference` (plain numpy, the specification)
+and a compiled one (numba); :func:`bilinear` picks the compiled one when numba is present. Points
+outside the node hull are clamped to it (constant extrapolation over the outer half pixel).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+try:  # pragma: no cover - exercised whenever numba is installed
+    import numba
+except ImportError:  # pragma: no cover
+    numba = None
+
+
+def bilinear_reference(field, x, y, *, x0, y0, dx, dy, out=None):
+    """Interpolate ``field`` at ``(x, y)`` with the bilinear basis.
+
+    Parameters
+    ----------
+    field : ndarray, shape (ny, nx)
+        Nodal values, node ``(j, i)`` at ``(x0 + i dx, y0 + j dy)``.
+    x, y : ndarray, shape (n,), m
+        Query points.
+    x0, y0, dx, dy : float, m
+        Grid origin (node (0, 0)) and spacing.
+    out : ndarray, shape (n,), optional
+        Output buffer.
+
+    Returns
+    -------
+    ndarray, shape (n,)
+    """
+    ny, nx = field.shape
+    fx = np.clip((np.asarray(x, float) - x0) / dx, 0.0, nx - 1.0)
+    fy = np.clip((np.asarray(y, float) - y0) / dy, 0.0, ny - 1.0)
+    i = np.minimum(fx.astype(np.int64), nx - 2)
+    j = np.minimum(fy.astype(np.int64), ny - 2)
+    tx = fx - i
+    ty = fy - j
+    res = ((1 - tx) * (1 - ty) * field[j, i] + tx * (1 - ty) * field[j, i + 1]
+           + (1 - tx) * ty * field[j + 1, i] + tx * ty * field[j + 1, i + 1])
+    if out is not None:
+        out[...] = res
+        return out
+    return res
+
+
+if numba is not None:
+    @numba.njit(cache=True, nogil=True, fastmath=False)
+    def _bilinear_numba(field, x, y, x0, y0, dx, dy, out):
+        ny, nx = field.shape
+        ix = 1.0 / dx
+        iy = 1.0 / dy
+        for p in range(x.shape[0]):
+            fx = (x[p] - x0) * ix
+            fy = (y[p] - y0) * iy
+            fx = min(max(fx, 0.0), nx - 1.0)
+            fy = min(max(fy, 0.0), ny - 1.0)
+            i = min(int(fx), nx - 2)
+            j = min(int(fy), ny - 2)
+            tx = fx - i
+            ty = fy - j
+            out[p] = ((1 - tx) * (1 - ty) * field[j, i] + tx * (1 - ty) * field[j, i + 1]
+                      + (1 - tx) * ty * field[j + 1, i] + tx * ty * field[j + 1, i + 1])
+        return out
+
+
+def bilinear(field, x, y, *, x0, y0, dx, dy, out=None):
+    """Compiled :func:`bilinear_reference` (same signature and results to round-off)."""
+    if numba is None:
+        return bilinear_reference(field, x, y, x0=x0, y0=y0, dx=dx, dy=dy, out=out)
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    y = np.ascontiguousarray(y, dtype=np.float64)
+    if out is None:
+        out = np.empty(x.shape[0])
+    return _bilinear_numba(np.ascontiguousarray(field, dtype=np.float64), x, y, float(x0), float(y0),
+                           float(dx), float(dy), out)
