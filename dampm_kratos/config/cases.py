@@ -17,15 +17,24 @@ SAMPLINGS = ("lattice", "jitter", "halton", "sobol", "gradient")
 
 @dataclasses.dataclass
 class TerrainSection(Section):
-    path: Path = key(doc="DTM raster: GeoTIFF or ESRI ASCII grid", kind="path")
+    path: Path | None = key(None, doc="DTM raster: GeoTIFF or ESRI ASCII grid (or give an expression)", kind="path")
+    expression: str | None = key(None, doc="analytic terrain Z(x, y) [m] generated at run time instead of a file", kind="str")
+    extent: list | None = key(None, doc="generated terrain: footprint [xmin, ymin, xmax, ymax]", kind="floats", dim="length", length=4)
+    cell: float = key(1.0, doc="generated terrain: pixel size", dim="length", lo=0.0, lo_open=True)
     crs: str | None = key(None, doc="CRS for a raster that has none (e.g. 'EPSG:31287'); else taken from the release file", kind="str")
     bbox: list | None = key(None, doc="crop to [xmin, ymin, xmax, ymax] in map coordinates", kind="floats", dim="length", length=4)
     window: list | None = key(None, doc="crop to a pixel window [col_off, row_off, width, height]", kind="ints", length=4)
-    nodata: str = key("error", doc="nodata inside the domain: 'error', or fill it from the 'nearest' valid node", kind="str",
-                      choices=("error", "nearest"))
+    nodata: str = key("error", doc="nodata inside the domain: 'error'; 'outside' (not part of the domain: material reaching it leaves as outflow); or fill it from the 'nearest' valid node",
+                      kind="str", choices=("error", "nearest", "outside"))
     reproject: str | None = key(None, doc="reproject the DTM to this metric CRS ('EPSG:xxxx' or 'utm'); needed for a geographic DTM", kind="str")
 
     def validate(self, *, name, file=None):
+        if (self.path is None) == (self.expression is None):
+            raise InputError("give the terrain as a file (path) or as an expression, one of the two", file=file,
+                             field=f"{name}.path", fix="add path = \"dtm.tif\" (or --dtm dtm.tif)")
+        if self.expression is not None and self.extent is None:
+            raise InputError("a generated terrain needs its extent", file=file, field=f"{name}.extent",
+                             fix="add extent = [0, 0, 100, 100] (metres)")
         if self.bbox is not None and self.window is not None:
             raise InputError("give either a bbox or a window, not both", file=file, field=f"{name}.bbox")
         if self.bbox is not None and not (self.bbox[0] < self.bbox[2] and self.bbox[1] < self.bbox[3]):

@@ -35,6 +35,10 @@ class Terrain:
         Projected, metric CRS.
     path : Path or None
         File the terrain was read from.
+    valid : ndarray of bool, shape (ny, nx)
+        Nodes that hold data; with ``nodata = 'outside'`` the others are outside Ω (their elevation is
+        filled from the nearest valid node so that interpolation stays defined) and the solver books
+        material that reaches them as outflow.
     dzdx, dzdy : ndarray, shape (ny, nx)
         Gradient ∇Z by central differences (one-sided at the edges).
     """
@@ -46,6 +50,7 @@ class Terrain:
     dy: float
     crs: object
     path: Path | None = None
+    valid: np.ndarray | None = dataclasses.field(default=None, repr=False)
     dzdx: np.ndarray = dataclasses.field(init=False, repr=False)
     dzdy: np.ndarray = dataclasses.field(init=False, repr=False)
 
@@ -54,6 +59,8 @@ class Terrain:
         if self.z.ndim != 2 or min(self.z.shape) < 2:
             raise InputError(f"terrain must be a 2D grid of at least 2x2 nodes, got shape {self.z.shape}",
                              file=self.path)
+        if self.valid is None:
+            self.valid = np.ones(self.z.shape, bool)
         self.dzdy, self.dzdx = np.gradient(self.z, self.dy, self.dx)
 
     @property
@@ -128,6 +135,12 @@ def _open_raster(path):
                          fix="give a GeoTIFF (.tif) or an ESRI ASCII grid (.asc)") from None
 
 
+def raster_crs(path):
+    """The CRS a raster declares, or None (an ESRI ASCII grid without .prj)."""
+    with _open_raster(path) as src:
+        return src.crs
+
+
 def parse_crs(text, *, field, file=None):
     """A CRS from user text ('EPSG:31287', WKT, PROJ string), with a clear error."""
     from rasterio.crs import CRS
@@ -179,8 +192,9 @@ def read_terrain(path, *, crs=None, bbox=None, window=None, nodata: str = "error
         Crop to the pixels that intersect this box (map coordinates).
     window : (col_off, row_off, width, height), optional
         Crop to a pixel window (raster row order, row 0 at the top).
-    nodata : {'error', 'nearest'}
-        What to do with nodata nodes inside the domain.
+    nodata : {'error', 'nearest', 'outside'}
+        What to do with nodata nodes inside the domain: refuse them, fill them from the nearest valid
+        node, or fill them and mark them outside Ω (``Terrain.valid``).
     reproject : str, optional
         Metric CRS to reproject to ('EPSG:xxxx', or 'utm' for the UTM zone of the raster's centre).
         Required for a geographic (degree) DTM.
@@ -236,12 +250,13 @@ def read_terrain(path, *, crs=None, bbox=None, window=None, nodata: str = "error
     transform = transform * transform.translation(c0, r0)
     if not valid.all():
         bad = np.argwhere(~valid)
-        if nodata != "nearest":
+        if nodata not in ("nearest", "outside"):
             rr, cc = bad[0]
             xb, yb = transform * (cc + 0.5, rr + 0.5)
             raise InputError(f"{len(bad)} nodata nodes inside the domain (first at x={xb:.2f}, y={yb:.2f})", file=path,
-                             field="nodata", fix="crop the domain (terrain.bbox / --bbox) to valid data, or fill with "
-                                                 "terrain.nodata = 'nearest' (--set terrain.nodata=nearest)")
+                             field="nodata", fix="crop the domain (terrain.bbox / --bbox) to valid data, or treat nodata as outside "
+                                    "the domain with terrain.nodata = 'outside' (--nodata outside), or fill it "
+                                    "with terrain.nodata = 'nearest'")
         if not valid.any():
             raise InputError("the domain holds no valid elevation", file=path, field="nodata")
         from scipy.ndimage import distance_transform_edt
@@ -250,7 +265,8 @@ def read_terrain(path, *, crs=None, bbox=None, window=None, nodata: str = "error
     dx, dy = transform.a, -transform.e
     xmin, ymax = transform.c, transform.f
     z = np.ascontiguousarray(arr[::-1])
-    return Terrain(z, xmin + 0.5 * dx, ymax - (h - 0.5) * dy, dx, dy, dst_crs, path)
+    mask = np.ascontiguousarray(valid[::-1]) if nodata == "outside" else None
+    return Terrain(z, xmin + 0.5 * dx, ymax - (h - 0.5) * dy, dx, dy, dst_crs, path, mask)
 
 
 def _reproject(src, src_crs, target, path):

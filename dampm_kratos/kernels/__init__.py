@@ -1,0 +1,1 @@
+"""Compiled numerical kernels (numba), each beside a plain-numpy reference of the same signature."""

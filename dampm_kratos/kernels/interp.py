@@ -71,8 +71,9 @@ def bilinear(field, x, y, *, x0, y0, dx, dy, out=None):
     """Compiled :func:`bilinear_reference` (same signature and results to round-off)."""
     if numba is None:
         return bilinear_reference(field, x, y, x0=x0, y0=y0, dx=dx, dy=dy, out=out)
-    x = np.ascontiguousarray(x, dtype=np.float64)
-    y = np.ascontiguousarray(y, dtype=np.float64)
+    # strided views (pos[:, 0]) are fine: numba compiles a specialisation for them, no copy is made
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
     if out is None:
         out = np.empty(x.shape[0])
     return _bilinear_numba(np.ascontiguousarray(field, dtype=np.float64), x, y, float(x0), float(y0),

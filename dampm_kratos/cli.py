@@ -1,0 +1,246 @@
+"""The ``dampm`` command. Parses flags, loads and validates the case, calls the library, and turns
+library errors into one clear message and an exit code (2: bad input, 3: failed conservation check).
+No numerics here.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import textwrap
+from pathlib import Path
+
+from . import __version__
+from .errors import ConservationError, DampmError, InputError
+
+EXIT_INPUT = 2
+EXIT_CHECK = 3
+
+
+class _Formatter(argparse.RawDescriptionHelpFormatter):
+    def __init__(self, prog):
+        super().__init__(prog, max_help_position=34, width=100)
+
+
+def _toml_str(s) -> str:
+    return json.dumps(str(s))
+
+
+def _csv_floats(text, flag, n):
+    try:
+        vals = [float(v) for v in text.replace(" ", "").split(",")]
+    except ValueError:
+        raise InputError(f"{flag} expects {n} comma-separated numbers, got {text!r}", field=flag) from None
+    if len(vals) != n:
+        raise InputError(f"{flag} expects {n} comma-separated numbers, got {len(vals)}", field=flag)
+    return vals
+
+
+def _particles_overrides(a) -> list[str]:
+    """Turn the flags of ``dampm particles`` into ``--set`` overrides (recorded in the outputs)."""
+    o = []
+    if a.dtm:
+        o.append(f"terrain.path={_toml_str(Path(a.dtm).resolve())}")
+    if a.crs:
+        o.append(f"terrain.crs={_toml_str(a.crs)}")
+    if a.bbox:
+        o.append(f"terrain.bbox={_csv_floats(a.bbox, '--bbox', 4)}")
+    if a.nodata:
+        o.append(f"terrain.nodata={_toml_str(a.nodata)}")
+    if a.release:
+        o.append(f"release.path={_toml_str(Path(a.release).resolve())}")
+    if a.thickness is not None:
+        o.append(f"release.thickness={a.thickness!r}")
+    if a.clip:
+        o.append("release.clip=true")
+    if a.reproject:
+        o.append("release.reproject=true")
+    if a.n is not None:
+        o.append(f"particles.n={a.n}")
+    if a.spacing is not None:
+        o.append(f"particles.spacing={a.spacing!r}")
+    if a.sampling:
+        o.append(f"particles.sampling={_toml_str(a.sampling)}")
+    if a.seed is not None:
+        o.append(f"particles.seed={a.seed}")
+    if a.velocity:
+        o.append(f"particles.velocity={_csv_floats(a.velocity, '--velocity', 2)}")
+    if a.density is not None:
+        o.append(f"particles.density={a.density!r}")
+    if a.format:
+        o.append(f"output.formats={[f.strip() for f in a.format.split(',')]}".replace("'", '"'))
+    return o
+
+
+def _load_particles_case(a):
+    from .config.cases import ParticlesCase
+    from .config.schema import apply_overrides, read_toml
+    flags = _particles_overrides(a)
+    overrides = flags + list(a.set or [])
+    if a.case:
+        if a.n is not None and a.spacing is None:
+            # --n replaces a spacing given in the case file (n and spacing exclude each other)
+            overrides.insert(0, "particles.spacing=-1")
+        data = read_toml(a.case)
+        if "particles.spacing=-1" in overrides:
+            overrides.remove("particles.spacing=-1")
+            data.get("particles", {}).pop("spacing", None)
+        return ParticlesCase.from_dict(data, file=a.case, overrides=overrides)
+    if not a.dtm and not any(s.startswith("terrain.") for s in overrides):
+        raise InputError("give a case file or the inputs as flags", field="dampm particles",
+                         fix="dampm particles cases/alr_release/case.toml, or "
+                             "dampm particles --dtm DTM.tif --release REL.shp --n 200000 -o out.h5")
+    if not a.release and not any(s.startswith("release.") for s in overrides):
+        raise InputError("no release zone given", field="--release",
+                         fix="add --release REL.shp (polygons) or a mask / thickness raster")
+    if a.n is None and a.spacing is None and not any(s.startswith(("particles.n=", "particles.spacing="))
+                                                     for s in overrides):
+        raise InputError("give the number of particles or their spacing", field="--n",
+                         fix="add --n 200000 (or --spacing 0.5)")
+    return ParticlesCase.from_dict(apply_overrides({}, []), base=Path.cwd(), overrides=overrides)
+
+
+def cmd_particles(a) -> int:
+    from .pipeline import run_particles
+    case = _load_particles_case(a)
+    say = (lambda m: None) if a.quiet else (lambda m: print(f"[dampm] {m}", file=sys.stderr, flush=True))
+    out = Path(a.output).resolve() if a.output else None
+    _, report = run_particles(case, output=out, progress=say)
+    if a.json:
+        print(json.dumps(report, default=str))
+    return 0
+
+
+def cmd_info(a) -> int:
+    from .info import format_text, summarize
+    s = summarize(a.file)
+    if a.json:
+        print(json.dumps(s, default=str))
+    else:
+        print(format_text(s))
+    return 0
+
+
+PARTICLES_HELP = textwrap.dedent("""\
+    Algorithm 1 of the reference paper: depth-averaged particles (material columns) inside a release
+    zone Ψ on a terrain Ω, in any number independent of the raster resolution. The thickness at each
+    particle is interpolated bilinearly from the input (or evaluated exactly for polygons of constant
+    thickness and analytic fields), and total volume and mass are checked against the input data
+    (Σ h_i × pixel area over Ψ) and against the exact integral where it is known.
+
+    Inputs come from a TOML case file, from flags, or both (flags win). Any case key can be set with
+    --set SECTION.KEY=VALUE (values are TOML: numbers, "5 m", [1, 2], true); every flag and --set is
+    recorded in the output file. Keys and units: docs/case-files.md.
+
+    Outputs: the HDF5 file given with -o (layout in docs/hdf5-layout.md) and, beside it, the formats of
+    output.formats: csv, json, vtu (ParaView), png (hillshade, ∂Ψ, particles coloured by height).
+
+    examples:
+      dampm particles cases/alr_release/case.toml
+      dampm particles cases/alr_release/case.toml --set particles.n=4000000 -o big.h5
+      dampm particles --dtm avaAlr.tif --release REL/relAlr.shp --n 200000 -o out.h5
+      dampm particles --dtm dtm.asc --crs EPSG:31287 --release mask.tif --thickness 1.5 --n 1e5 -o o.h5
+      dampm particles --dtm dtm.tif --release rel.shp --spacing 1 --sampling jitter --velocity 2,0 -o o.h5
+
+    exit codes: 0 done, 2 bad input (the message names the file, the key and a fix),
+                3 conservation check failed (check.tolerance / check.exact_tolerance).
+    """)
+
+INFO_HELP = textwrap.dedent("""\
+    Summary of any file dampm writes (particle files .h5/.json/.csv, ParaView .vtu, GeoTIFF rasters).
+    Totals are recomputed from the particles. With --json, one JSON object whose keys are a stable
+    interface: kind, count, total_mass [kg], total_volume [m3], momentum [kg m/s], centroid [m,
+    mass-weighted], bbox, crs, and for particles made from input data input_volume, input_mass and
+    errors (relative conservation errors).
+
+    examples:
+      dampm info out/particles.h5
+      dampm info out/particles.h5 --json | python -c "import json,sys; print(json.load(sys.stdin)['total_mass'])"
+    """)
+
+
+def _int_like(text):
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if not v.is_integer():
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}")
+    return int(v)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="dampm", formatter_class=_Formatter,
+        description="dampm-kratos: landslide runout with the depth-averaged MPM, and its hand-off to 3D "
+                    "material points in KRATOS MPMApplication.",
+        epilog=textwrap.dedent("""\
+            start here:
+              dampm particles cases/alr_release/case.toml   particles from a DTM and a release zone
+              dampm info out/particles.h5 --json            totals of any file dampm writes
+            Each subcommand has its own --help with examples."""))
+    p.add_argument("--version", action="version", version=f"dampm-kratos {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    q = sub.add_parser("particles", help="depth-averaged particles from a DTM and a release zone (Algorithm 1)",
+                       description=PARTICLES_HELP, formatter_class=_Formatter)
+    q.add_argument("case", nargs="?", help="TOML case file (optional when the inputs are given as flags)")
+    g = q.add_argument_group("terrain")
+    g.add_argument("--dtm", metavar="FILE", help="DTM: GeoTIFF or ESRI ASCII grid (terrain.path)")
+    g.add_argument("--crs", help="CRS of a DTM that has none, e.g. EPSG:31287 (terrain.crs)")
+    g.add_argument("--bbox", metavar="XMIN,YMIN,XMAX,YMAX", help="crop the DTM, map coordinates (terrain.bbox)")
+    g.add_argument("--nodata", choices=("error", "outside", "nearest"),
+                   help="nodata in the domain: refuse (default), outside of Ω, or fill nearest (terrain.nodata)")
+    g = q.add_argument_group("release")
+    g.add_argument("--release", metavar="FILE", help="polygons (.shp/.geojson) or a mask/thickness raster (release.path)")
+    g.add_argument("--thickness", type=float, metavar="M", help="constant thickness [m] (release.thickness)")
+    g.add_argument("--clip", action="store_true", help="clip a release partly outside the DTM (release.clip)")
+    g.add_argument("--reproject", action="store_true", help="reproject polygons in another CRS (release.reproject)")
+    g = q.add_argument_group("particles")
+    g.add_argument("--n", type=_int_like, metavar="N", help="number of particles N_p, e.g. 200000 or 4e6 (particles.n)")
+    g.add_argument("--spacing", type=float, metavar="M", help="particle spacing [m] instead of --n (particles.spacing)")
+    g.add_argument("--sampling", choices=("lattice", "jitter", "halton", "sobol", "gradient"),
+                   help="where particles go (particles.sampling, default lattice)")
+    g.add_argument("--seed", type=int, help="seed of the random samplings (particles.seed)")
+    g.add_argument("--velocity", metavar="UX,UY", help="initial velocity [m/s] (particles.velocity)")
+    g.add_argument("--density", type=float, metavar="KG_M3", help="density [kg/m3] (particles.density)")
+    g = q.add_argument_group("output")
+    g.add_argument("-o", "--output", metavar="FILE.h5", help="particle file (output.path); others go beside it")
+    g.add_argument("--format", metavar="LIST", help="comma-separated: h5,csv,json,vtu,png (output.formats)")
+    g.add_argument("--set", action="append", metavar="KEY=VALUE", help="override any case key (repeatable)")
+    g.add_argument("--json", action="store_true", help="print the report (totals, errors, timings) as JSON")
+    g.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
+    q.set_defaults(func=cmd_particles)
+
+    q = sub.add_parser("info", help="summary of any file dampm writes", description=INFO_HELP,
+                       formatter_class=_Formatter)
+    q.add_argument("file", help="a file written by dampm")
+    q.add_argument("--json", action="store_true", help="one JSON object (stable keys)")
+    q.set_defaults(func=cmd_info)
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    a = parser.parse_args(argv)
+    if not getattr(a, "func", None):
+        parser.print_help()
+        return 0
+    try:
+        return a.func(a)
+    except ConservationError as exc:
+        print(f"dampm {a.command}: conservation check failed: {exc}", file=sys.stderr)
+        return EXIT_CHECK
+    except InputError as exc:
+        print(f"dampm {a.command}: error: {exc}", file=sys.stderr)
+        return EXIT_INPUT
+    except DampmError as exc:
+        print(f"dampm {a.command}: error: {exc}", file=sys.stderr)
+        return EXIT_INPUT
+    except KeyboardInterrupt:
+        print(f"dampm {a.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

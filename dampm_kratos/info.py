@@ -1,0 +1,136 @@
+"""``dampm info``: a summary of any file the toolkit writes.
+
+The JSON keys are a stable interface: ``kind``, ``count``, ``total_mass`` [kg], ``total_volume`` [m³],
+``momentum`` [kg m/s, vector], ``centroid`` [m, mass-weighted, vector], ``bbox`` ([min..., max...], m),
+``crs`` (EPSG code as 'EPSG:xxxx' or WKT), and for particle sets made from input data ``input_volume``,
+``input_mass`` and ``errors`` (relative conservation errors: ``volume_vs_input``, ``mass_vs_input``,
+and ``volume_vs_exact``, ``mass_vs_exact`` where the exact integral is known).
+Totals are always recomputed from the particle arrays, never copied from stored metadata.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+
+
+def _crs_text(wkt, epsg=None):
+    if epsg:
+        return f"EPSG:{int(epsg)}"
+    if not wkt:
+        return None
+    from rasterio.crs import CRS
+    try:
+        c = CRS.from_wkt(wkt)
+        return f"EPSG:{c.to_epsg()}" if c.to_epsg() else wkt
+    except Exception:
+        return wkt
+
+
+def summarize_particles(parts, attrs: dict) -> dict:
+    out = {"kind": parts.kind}
+    out.update(parts.totals())
+    out["bbox"] = parts.bbox()
+    out["crs"] = _crs_text(attrs.get("crs"), attrs.get("crs_epsg"))
+    rep = attrs.get("report") or {}
+    for k in ("input_volume", "input_mass", "exact_volume", "exact_mass"):
+        if rep.get(k) is not None:
+            out[k] = rep[k]
+    if "input_volume" in rep:
+        vol, mass = out["total_volume"], out["total_mass"]
+        rel = lambda a, b: abs(a - b) / abs(b) if b else None  # noqa: E731
+        errors = {"volume_vs_input": rel(vol, rep["input_volume"]), "mass_vs_input": rel(mass, rep["input_mass"])}
+        if rep.get("exact_volume") is not None:
+            errors["volume_vs_exact"] = rel(vol, rep["exact_volume"])
+            errors["mass_vs_exact"] = rel(mass, rep["exact_mass"])
+        out["errors"] = errors
+    if parts.kind == "columns" and len(parts):
+        h = parts["height"]
+        out["height"] = {"min": float(h.min()), "max": float(h.max()), "mean": float(h.mean())}
+        a = parts["area"]
+        out["area"] = {"min": float(a.min()), "max": float(a.max()), "total": float(a.sum())}
+    for k in ("config_hash", "package_version", "schema_version"):
+        if k in attrs:
+            out[k] = attrs[k]
+    if attrs.get("overrides"):
+        out["overrides"] = attrs["overrides"]
+    return out
+
+
+def summarize(path) -> dict:
+    """Summary dictionary of a toolkit file (see the module docstring for the keys)."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError("file not found", file=path, fix="check the path")
+    suf = path.suffix.lower()
+    if suf in (".h5", ".hdf5"):
+        from .io.particle_files import open_h5, read_h5_group, root_attrs
+        with open_h5(path) as h5:
+            attrs = root_attrs(h5)
+            kind = attrs.get("kind")
+            if "particles" not in h5 or kind not in ("columns", "points3d"):
+                raise InputError(f"no particle set in this file (kind {kind!r})", file=path, field="kind")
+            parts = read_h5_group(h5["particles"], kind, path=path)
+        out = summarize_particles(parts, attrs)
+        out["file"] = str(path)
+        return out
+    if suf == ".json":
+        from .particles.particleset import ParticleSet
+        doc = json.loads(path.read_text())
+        if doc.get("format") != "dampm-kratos":
+            raise InputError("not a dampm-kratos JSON file", file=path, field="format")
+        parts = ParticleSet(doc["kind"], {k: np.asarray(v) for k, v in doc["particles"].items()})
+        attrs = doc.get("attrs", {})
+        out = summarize_particles(parts, {"crs": attrs.get("crs")})
+        out["file"] = str(path)
+        return out
+    if suf in (".tif", ".tiff", ".asc"):
+        import rasterio
+        with rasterio.open(path) as src:
+            a = src.read(1, masked=True)
+            return {"kind": "raster", "file": str(path), "shape": [src.height, src.width],
+                    "bbox": list(src.bounds), "crs": src.crs.to_string() if src.crs else None,
+                    "resolution": list(src.res), "min": float(a.min()), "max": float(a.max()),
+                    "description": src.descriptions[0]}
+    if suf == ".vtu":
+        import meshio
+        m = meshio.read(path)
+        out = {"kind": "vtu", "file": str(path), "count": int(len(m.points)),
+               "fields": sorted(m.point_data)}
+        if "mass" in m.point_data:
+            mass = np.asarray(m.point_data["mass"], float)
+            out["total_mass"] = float(mass.sum())
+            out["centroid"] = ((mass @ m.points) / mass.sum()).tolist() if mass.sum() else None
+        if "volume" in m.point_data:
+            out["total_volume"] = float(np.sum(m.point_data["volume"]))
+        return out
+    if suf == ".csv":
+        with open(path) as fh:
+            header = fh.readline().strip().split(",")
+        data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+        cols = {h.split(" [")[0]: data[:, i] for i, h in enumerate(header)}
+        out = {"kind": "table", "file": str(path), "count": int(data.shape[0]), "columns": list(cols)}
+        if "mass" in cols:
+            out["total_mass"] = float(cols["mass"].sum())
+        if "volume" in cols:
+            out["total_volume"] = float(cols["volume"].sum())
+        return out
+    raise InputError(f"dampm info does not know files of type '{suf}'", file=path,
+                     fix="give a .h5, .json, .csv, .vtu or .tif written by dampm")
+
+
+def format_text(s: dict) -> str:
+    """A human-readable rendering of a summary."""
+    lines = []
+    for k, v in s.items():
+        if isinstance(v, float):
+            v = f"{v:.10g}"
+        elif isinstance(v, list) and v and isinstance(v[0], float):
+            v = "[" + ", ".join(f"{x:.6g}" for x in v) + "]"
+        elif isinstance(v, dict):
+            v = ", ".join(f"{a}={b:.3e}" if isinstance(b, float) else f"{a}={b}" for a, b in v.items())
+        lines.append(f"{k:>16}: {v}")
+    return "\n".join(lines)

@@ -1,0 +1,1 @@
+"""Everything that touches files: terrain and release readers, vector files, particle files, atomic writes."""

@@ -1,0 +1,229 @@
+"""Particle files: HDF5 (primary), CSV, JSON and ParaView VTU, all driven by the particle schema.
+
+HDF5 layout (documented in ``docs/hdf5-layout.md``)::
+
+    /                        attrs: format='dampm-kratos', kind ('columns' | 'points3d'),
+                                    schema_version, package_version, crs (WKT), crs_epsg,
+                                    config (resolved configuration, JSON), config_hash,
+                                    overrides (JSON list), report (JSON: conservation, timings)
+    /particles/<field>       one dataset per schema field, shape (n,) or (n, k);
+                             attrs: unit, components (comma-separated), doc
+    /release                 attrs: boundary_wkt (∂Ψ), source  (particle files made from a release)
+
+All writes are atomic: the file is written beside the target under a temporary name, then renamed.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from ..particles.particleset import ParticleSet
+from ..particles.schema import SCHEMAS
+from .atomic import atomic_path
+
+FORMAT = "dampm-kratos"
+SCHEMA_VERSION = 1
+
+
+def _version():
+    from .. import __version__
+    return __version__
+
+
+def write_h5_groups(h5, parts: ParticleSet, attrs: dict | None = None, group: str = "particles"):
+    """Write a particle set into an open h5py file or group (used by checkpoints too)."""
+    g = h5.require_group(group)
+    for f in parts.schema:
+        a = parts[f.name]
+        d = g.create_dataset(f.name, data=a)
+        d.attrs["unit"] = f.unit
+        d.attrs["components"] = ",".join(f.components)
+        d.attrs["doc"] = f.doc
+    return g
+
+
+def _root_attrs(h5, parts, attrs):
+    h5.attrs["format"] = FORMAT
+    h5.attrs["kind"] = parts.kind
+    h5.attrs["schema_version"] = SCHEMA_VERSION
+    h5.attrs["package_version"] = _version()
+    for k, v in (attrs or {}).items():
+        if v is None:
+            continue
+        if k == "crs":
+            h5.attrs["crs"] = v.to_wkt()
+            epsg = v.to_epsg()
+            if epsg:
+                h5.attrs["crs_epsg"] = epsg
+        elif isinstance(v, (dict, list)):
+            h5.attrs[k] = json.dumps(v, default=_json_default)
+        else:
+            h5.attrs[k] = v
+
+
+def _json_default(o):
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)
+
+
+def write_h5(path, parts: ParticleSet, attrs: dict | None = None, release=None) -> Path:
+    """Write a particle set to HDF5 (layout in the module docstring), atomically.
+
+    Parameters
+    ----------
+    path : path
+    parts : ParticleSet
+    attrs : dict, optional
+        Root attributes: ``crs`` (rasterio CRS), ``config`` (dict), ``config_hash``, ``overrides``, ``report``...
+    release : ReleaseZone, optional
+        Its boundary is stored under ``/release``.
+    """
+    import h5py
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        with h5py.File(tmp, "w") as h5:
+            _root_attrs(h5, parts, attrs)
+            write_h5_groups(h5, parts)
+            if release is not None:
+                g = h5.create_group("release")
+                g.attrs["boundary_wkt"] = release.polygon.wkt
+                g.attrs["source"] = release.source
+    return path
+
+
+def open_h5(path):
+    """Open a toolkit HDF5 file for reading, with clear errors for other files."""
+    import h5py
+    path = Path(path)
+    if not path.exists():
+        raise InputError("file not found", file=path, fix="check the path")
+    try:
+        h5 = h5py.File(path, "r")
+    except OSError as exc:
+        raise InputError(f"not an HDF5 file ({exc})", file=path, fix="give a .h5 file written by dampm") from None
+    if h5.attrs.get("format") != FORMAT:
+        h5.close()
+        raise InputError("not a dampm-kratos file (no format='dampm-kratos' attribute)", file=path,
+                         fix="give a file written by dampm particles, dampm run or dampm convert")
+    return h5
+
+
+def root_attrs(h5) -> dict:
+    out = {}
+    for k, v in h5.attrs.items():
+        if isinstance(v, bytes):
+            v = v.decode()
+        if k in ("config", "overrides", "report") and isinstance(v, str):
+            try:
+                v = json.loads(v)
+            except json.JSONDecodeError:
+                pass
+        elif isinstance(v, np.generic):
+            v = v.item()
+        out[k] = v
+    return out
+
+
+def read_h5_group(g, kind: str, fields=None, path=None) -> ParticleSet:
+    schema = SCHEMAS[kind]
+    names = fields or schema.names
+    arrays = {}
+    for name in names:
+        if name not in g:
+            raise InputError(f"dataset '{g.name}/{name}' is missing", file=path, field=name,
+                             fix="the file is incomplete or from another tool; regenerate it")
+        arrays[name] = g[name][()]
+    return ParticleSet(schema, arrays)
+
+
+def read_h5(path, *, kind: str | None = None, fields=None) -> ParticleSet:
+    """Read a particle file; ``kind`` ('columns' or 'points3d') refuses a file of the other kind."""
+    with open_h5(path) as h5:
+        attrs = root_attrs(h5)
+        file_kind = attrs.get("kind")
+        if kind is not None and file_kind != kind:
+            what = {"columns": "depth-averaged columns", "points3d": "3D particles"}
+            raise InputError(f"the file holds {what.get(file_kind, file_kind)}, but {what.get(kind, kind)} are needed",
+                             file=path, field="kind",
+                             fix="give a particle file of columns (dampm particles / a run checkpoint)" if kind == "columns"
+                             else "convert the columns first: dampm convert IN --spacing-z R -o OUT.h5")
+        if "particles" not in h5:
+            raise InputError("no /particles group", file=path, field="particles")
+        parts = read_h5_group(h5["particles"], file_kind, fields, path)
+        parts.attrs.update(attrs)
+        if "release" in h5:
+            parts.attrs["release_boundary_wkt"] = h5["release"].attrs.get("boundary_wkt")
+    return parts
+
+
+def table(parts: ParticleSet):
+    """Flat column names and a 2D float array of a particle set (for CSV)."""
+    names, cols = [], []
+    for f in parts.schema:
+        a = parts[f.name]
+        names += f.column_names()
+        cols.append(a.reshape(len(a), -1))
+    return names, cols
+
+
+def write_csv(path, parts: ParticleSet, float_format: str = "%.10g") -> Path:
+    """CSV with one header line of ``name_component [unit]`` columns, atomically."""
+    names, cols = table(parts)
+    units = []
+    for f in parts.schema:
+        units += [f.unit] * max(1, len(f.components))
+    header = ",".join(f"{n} [{u}]" if u else n for n, u in zip(names, units))
+    fmts = []
+    for f in parts.schema:
+        fmts += (["%d"] if np.dtype(f.dtype).kind in "iu" else [float_format]) * max(1, len(f.components))
+    data = np.column_stack([c.astype(np.float64) if c.dtype.kind == "f" else c for c in cols]) if cols else np.zeros((0, 0))
+    with atomic_path(path) as tmp:
+        np.savetxt(tmp, data, delimiter=",", header=header, comments="", fmt=fmts)
+    return Path(path)
+
+
+def write_json(path, parts: ParticleSet, attrs: dict | None = None) -> Path:
+    """JSON: ``{"kind", "units", "count", "attrs", "particles": {field: list}}``, atomically."""
+    from .atomic import write_text
+    doc = {"format": FORMAT, "kind": parts.kind, "count": len(parts),
+           "units": {f.name: f.unit for f in parts.schema},
+           "components": {f.name: list(f.components) for f in parts.schema if f.components},
+           "attrs": {k: (v.to_wkt() if hasattr(v, "to_wkt") else v) for k, v in (attrs or {}).items() if v is not None},
+           "particles": {f.name: parts[f.name].tolist() for f in parts.schema}}
+    write_text(path, json.dumps(doc, default=_json_default))
+    return Path(path)
+
+
+def write_vtu(path, parts: ParticleSet, z=None) -> Path:
+    """ParaView point file (VTU, one vertex cell per particle), atomically.
+
+    Columns are placed at ``(x, y, z)`` with ``z`` the terrain elevation under them if given (else 0);
+    every schema field becomes point data (vectors padded to 3 components for ParaView's glyphs).
+    """
+    import meshio
+    pos = parts["position"]
+    n = len(parts)
+    pts = np.zeros((n, 3))
+    pts[:, :pos.shape[1]] = pos
+    if z is not None and pos.shape[1] == 2:
+        pts[:, 2] = z
+    data = {}
+    for f in parts.schema:
+        a = parts[f.name]
+        if f.name == "position":
+            continue
+        if a.ndim == 2 and a.shape[1] == 2:
+            a = np.column_stack([a, np.zeros(n)])
+        data[f.name] = a if a.dtype.kind == "f" else a.astype(np.float64 if a.dtype.itemsize > 4 else np.int32)
+    mesh = meshio.Mesh(pts, [("vertex", np.arange(n).reshape(-1, 1))], point_data=data)
+    with atomic_path(path, suffix=".vtu") as tmp:
+        meshio.write(tmp, mesh, file_format="vtu", binary=True)
+    return Path(path)

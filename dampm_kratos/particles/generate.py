@@ -1,0 +1,215 @@
+"""Algorithm 1: depth-averaged particles (columns) from a terrain and a release zone.
+
+Pipeline, each stage timed (the benchmark reports them):
+
+1. **sampling** — positions and plan areas in Ψ (:mod:`.sampling`), including the
+   **point-in-polygon** step (lattice rasterisation of Ψ and the exact cut cells on ∂Ψ);
+2. **interpolation** — vertical thickness ``h_p`` at each particle (bilinear from the release grid, or
+   the exact analytic / constant thickness);
+3. **state** — volume ``h_p A_p``, mass ``ρ V_p``, velocity, initial depth-integrated stress;
+4. **checks** — total volume and mass against the input data (Σ h_i × pixel area over Ψ) and against the
+   exact integral where known, failing above the configured tolerances.
+"""
+from __future__ import annotations
+
+import math
+import os
+import time
+
+import numpy as np
+
+from ..errors import ConservationError, InputError, MemoryLimitError
+from ..kernels.columns import GRAVITY, column_state
+from .particleset import ParticleSet
+from .schema import COLUMNS
+from . import sampling as smp
+
+#: peak memory of generation relative to the output arrays (measured by the benchmark)
+PEAK_FACTOR = 3.0
+
+
+def available_memory() -> int:
+    """Bytes of memory available to a new allocation (``MemAvailable`` on Linux)."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES")
+
+
+def check_memory(n: int, fraction: float, *, schema=COLUMNS, field="particles.n", what="particles") -> int:
+    """Refuse ``n`` particles whose estimated peak memory exceeds ``fraction`` of the available memory."""
+    need = int(PEAK_FACTOR * schema.bytes_per_particle * n)
+    have = available_memory()
+    if need > fraction * have:
+        nmax = int(fraction * have / (PEAK_FACTOR * schema.bytes_per_particle))
+        raise MemoryLimitError(f"{n:.3g} {what} need about {need / 2**30:.1f} GiB ({schema.bytes_per_particle} B each, "
+                               f"x{PEAK_FACTOR:g} at peak), but only {have / 2**30:.1f} GiB are available "
+                               f"(limit {fraction:g} of it)", field=field,
+                               fix=f"ask for at most {nmax:.3g} {what}, or run on a machine with more memory")
+    return need
+
+
+def load_terrain(terrain_section, release_section=None):
+    """Read or generate the terrain of a case; an ESRI grid without CRS takes the release file's."""
+    from ..io.terrain import Terrain, read_terrain
+    ts = terrain_section
+    if ts.expression is not None:
+        from ..expr import Expression
+        zf = Expression(ts.expression, ("x", "y"), key="terrain.expression")
+        xmin, ymin, xmax, ymax = ts.extent
+        nx = max(2, round((xmax - xmin) / ts.cell))
+        ny = max(2, round((ymax - ymin) / ts.cell))
+        return Terrain.from_function(lambda x, y: zf(x=x, y=y), nx=nx, ny=ny, dx=(xmax - xmin) / nx,
+                                     dy=(ymax - ymin) / ny, x0=xmin + 0.5 * (xmax - xmin) / nx,
+                                     y0=ymin + 0.5 * (ymax - ymin) / ny, crs=ts.crs or "EPSG:32632")
+    crs = ts.crs
+    if crs is None and release_section is not None and release_section.path is not None:
+        from ..io.terrain import raster_crs
+        if ts.path.exists() and raster_crs(ts.path) is None and release_section.path.exists():
+            from ..io.release import release_file_crs
+            crs = release_file_crs(release_section.path)
+    return read_terrain(ts.path, crs=crs, bbox=ts.bbox, window=ts.window, nodata=ts.nodata, reproject=ts.reproject)
+
+
+def target_spacing(zone, ps) -> float:
+    if ps.spacing is not None:
+        return ps.spacing
+    return smp.spacing_for(zone.polygon, ps.n)
+
+
+def sample(zone, terrain, ps) -> smp.Samples:
+    """Positions and areas by the section's sampling (lattice count corrected once towards ``n``)."""
+    if ps.sampling in ("halton", "sobol"):
+        n = ps.n if ps.n is not None else max(1, round(zone.polygon.area / ps.spacing ** 2))
+        return smp.low_discrepancy(zone.polygon, n, ps.sampling, ps.seed)
+    if ps.sampling == "gradient":
+        n = ps.n if ps.n is not None else max(1, round(zone.polygon.area / ps.spacing ** 2))
+        return smp.gradient(zone.polygon, n, lambda x, y: terrain.interpolate(terrain.slope, x, y),
+                            ps.refine_slope, ps.refine_factor)
+    s = target_spacing(zone, ps)
+    f = smp.lattice if ps.sampling == "lattice" else (lambda poly, sp: smp.jitter(poly, sp, ps.seed))
+    out = f(zone.polygon, s)
+    if ps.n is not None and len(out.area) != ps.n:
+        # boundary cells add particles: one secant step on the spacing towards the requested count
+        s2 = s * math.sqrt(len(out.area) / ps.n)
+        out2 = f(zone.polygon, s2)
+        if abs(len(out2.area) - ps.n) < abs(len(out.area) - ps.n):
+            out = out2
+    return out
+
+
+def generate_columns(terrain, zone, ps, check=None, *, progress=None):
+    """Algorithm 1 on a terrain and release zone.
+
+    Parameters
+    ----------
+    terrain : Terrain
+    zone : ReleaseZone
+    ps : ParticlesSection
+    check : CheckSection, optional
+        Tolerances; ``None`` reports without failing.
+    progress : callable(str), optional
+
+    Returns
+    -------
+    particles : ParticleSet of kind 'columns'
+    report : dict
+        Counts, stage timings [s], input and exact totals and relative errors.
+    """
+    say = progress or (lambda msg: None)
+    t = {}
+    n_est = ps.n if ps.n is not None else int(zone.polygon.area / ps.spacing ** 2) + 1
+    check_memory(n_est, ps.max_memory_fraction)
+
+    t0 = time.perf_counter()
+    samples = sample(zone, terrain, ps)
+    t["sampling"] = time.perf_counter() - t0
+    n = len(samples.area)
+    if n < 1:
+        raise InputError(f"no particle fits in the release zone (area {zone.polygon.area:g} m², spacing "
+                         f"{samples.spacing:g} m)", field="particles.spacing", fix="use a smaller spacing or a larger n")
+    say(f"sampled {n} particles ({ps.sampling}, spacing {samples.spacing:.4g} m, {samples.boundary} on the boundary)")
+
+    t0 = time.perf_counter()
+    pos = samples.position
+    height = np.empty(n)
+    zone.thickness_at(pos[:, 0], pos[:, 1], out=height)
+    t["interpolation"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    area = samples.area
+    if ps.mass == "equal_mass":
+        vol_total = float(np.dot(height, area))
+        if np.any(height <= 0):
+            raise InputError("equal_mass needs a positive thickness at every particle", field="particles.mass",
+                             fix="use particles.mass = 'equal_area'")
+        area = (vol_total / n) / height
+    arrays = {"position": pos, "area": area, "height": height,
+              "volume": np.empty(n), "mass": np.empty(n), "stress": np.empty((n, 3)),
+              "id": np.arange(n, dtype=np.int64)}
+    column_state(height, area, ps.density, ps.earth_pressure, GRAVITY, arrays["mass"], arrays["volume"], arrays["stress"])
+    vel = np.empty((n, 2))
+    if ps.velocity_field is not None:
+        from ..expr import Expression
+        for k, src in enumerate(ps.velocity_field):
+            e = Expression(src, ("x", "y"), key=f"particles.velocity_field[{k}]")
+            vel[:, k] = e(x=pos[:, 0], y=pos[:, 1])
+    else:
+        vel[:, 0] = ps.velocity[0]
+        vel[:, 1] = ps.velocity[1]
+    arrays["velocity"] = vel
+    mat = np.empty(n, dtype=np.int32)
+    mat.fill(ps.material_id)
+    arrays["material"] = mat
+    parts = ParticleSet(COLUMNS, arrays)
+    t["state"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    report = conservation_report(parts, zone, ps.density)
+    bad = ~np.isfinite(height)
+    if bad.any():
+        raise InputError(f"{int(bad.sum())} particles got a non-finite thickness", field="release")
+    t["checks"] = time.perf_counter() - t0
+    report.update(count=n, spacing=samples.spacing, boundary_particles=samples.boundary, sampling=ps.sampling,
+                  release_area=float(zone.polygon.area), timings=t)
+    if check is not None:
+        enforce(report, check)
+    return parts, report
+
+
+def conservation_report(parts, zone, density) -> dict:
+    """Totals of a column set against the release's input data and exact integral."""
+    vol = float(np.sum(parts["volume"]))
+    mass = float(np.sum(parts["mass"]))
+    vin = zone.input_volume
+    rep = {"total_volume": vol, "total_mass": mass, "input_volume": vin, "input_mass": density * vin,
+           "exact_volume": zone.exact_volume,
+           "exact_mass": None if zone.exact_volume is None else density * zone.exact_volume}
+    rel = lambda a, b: abs(a - b) / abs(b) if b else float("inf")  # noqa: E731
+    errors = {"volume_vs_input": rel(vol, vin), "mass_vs_input": rel(mass, density * vin)}
+    if zone.exact_volume is not None:
+        errors["volume_vs_exact"] = rel(vol, zone.exact_volume)
+        errors["mass_vs_exact"] = rel(mass, density * zone.exact_volume)
+    rep["errors"] = errors
+    return rep
+
+
+def enforce(report, check):
+    """Raise :class:`ConservationError` where an error exceeds its tolerance."""
+    e = report["errors"]
+    msgs = []
+    if e["volume_vs_input"] > check.tolerance:
+        msgs.append(f"total volume {report['total_volume']:.6g} m³ differs from the input data "
+                    f"{report['input_volume']:.6g} m³ by {100 * e['volume_vs_input']:.3g} % (tolerance "
+                    f"{100 * check.tolerance:g} %, check.tolerance)")
+    if "volume_vs_exact" in e and e["volume_vs_exact"] > check.exact_tolerance:
+        msgs.append(f"total volume {report['total_volume']:.6g} m³ differs from the exact integral "
+                    f"{report['exact_volume']:.6g} m³ by {100 * e['volume_vs_exact']:.3g} % (tolerance "
+                    f"{100 * check.exact_tolerance:g} %, check.exact_tolerance)")
+    if msgs:
+        raise ConservationError("; ".join(msgs) + ". Use more particles (particles.n), or a coarser DTM "
+                                "resolution is limiting: raise the tolerance if that is expected.")

@@ -1,0 +1,82 @@
+"""Figures a person would rather look at than read: hillshaded terrain with ∂Ψ and particles.
+
+Matplotlib with the non-interactive Agg backend; every figure is saved atomically as PNG.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .io.atomic import atomic_path
+
+MAX_PLOTTED = 300_000  #: particles drawn at most (a random subset beyond, stated in the title)
+
+
+def hillshade(z, dx, dy, azimuth=315.0, altitude=45.0):
+    """Hillshade in [0, 1] of a y-ascending grid (the standard ESRI formula)."""
+    gy, gx = np.gradient(z, dy, dx)
+    slope = np.arctan(np.hypot(gx, gy))
+    aspect = np.arctan2(-gx, gy)
+    az, alt = np.radians(azimuth), np.radians(altitude)
+    shade = np.sin(alt) * np.cos(slope) + np.cos(alt) * np.sin(slope) * np.cos(az - aspect)
+    return np.clip(shade, 0, 1)
+
+
+def _figure(terrain, title, extent=None):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(8, 7), dpi=120)
+    x0, y0, x1, y1 = terrain.footprint
+    flat = np.ptp(terrain.z) < 1e-9
+    if not flat:
+        ax.imshow(hillshade(terrain.z, terrain.dx, terrain.dy), origin="lower", extent=(x0, x1, y0, y1),
+                  cmap="gray", vmin=0, vmax=1, interpolation="bilinear")
+        levels = np.linspace(terrain.z.min(), terrain.z.max(), 16)[1:-1]
+        ax.contour(terrain.x, terrain.y, terrain.z, levels=levels, colors="k", linewidths=0.3, alpha=0.5)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(title, fontsize=10)
+    if extent is not None:
+        ax.set_xlim(extent[0], extent[2])
+        ax.set_ylim(extent[1], extent[3])
+    return fig, ax
+
+
+def plot_boundary(ax, polygon, **kw):
+    import shapely
+    style = dict(color="crimson", lw=1.2)
+    style.update(kw)
+    for part in shapely.get_parts(polygon):
+        for ring in [part.exterior, *part.interiors]:
+            xy = np.asarray(ring.coords)
+            ax.plot(xy[:, 0], xy[:, 1], **style)
+
+
+def particles_figure(path, terrain, parts, polygon=None, *, title="", margin=0.15, seed=0):
+    """Hillshade of Ω, the contour ∂Ψ and particles coloured by height (paper, Figures 4, 7, 9)."""
+    import matplotlib.pyplot as plt
+    pos = parts["position"]
+    h = parts["height"]
+    n = len(parts)
+    idx = np.arange(n)
+    note = f"{n:,} particles"
+    if n > MAX_PLOTTED:
+        idx = np.sort(np.random.default_rng(seed).choice(n, MAX_PLOTTED, replace=False))
+        note += f" ({MAX_PLOTTED:,} drawn at random)"
+    bx0, by0 = pos.min(axis=0)
+    bx1, by1 = pos.max(axis=0)
+    w = max(bx1 - bx0, by1 - by0, 1e-9)
+    fx0, fy0, fx1, fy1 = terrain.footprint
+    ext = (max(fx0, bx0 - margin * w), max(fy0, by0 - margin * w), min(fx1, bx1 + margin * w), min(fy1, by1 + margin * w))
+    fig, ax = _figure(terrain, (title + "\n" if title else "") + note, ext)
+    size = max(0.05, min(4.0, 2e4 / max(len(idx), 1)))
+    sc = ax.scatter(pos[idx, 0], pos[idx, 1], c=h[idx], s=size, cmap="viridis", linewidths=0, rasterized=True)
+    if polygon is not None:
+        plot_boundary(ax, polygon)
+    cb = fig.colorbar(sc, ax=ax, shrink=0.8)
+    cb.set_label("height h [m] (vertical)")
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, format="png", bbox_inches="tight")
+    plt.close(fig)
+    return path
