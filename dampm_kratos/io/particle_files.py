@@ -7,7 +7,9 @@ HDF5 layout (documented in ``docs/hdf5-layout.md``)::
                                     config (resolved configuration, JSON), config_hash,
                                     overrides (JSON list), report (JSON: conservation, timings)
     /particles/<field>       one dataset per schema field, shape (n,) or (n, k);
-                             attrs: unit, components (comma-separated), doc
+                             attrs: unit, components (comma-separated), doc. A field whose
+                             elements are all equal is stored as its HDF5 fill value (no data
+                             blocks); every reader sees the full array.
     /release                 attrs: boundary_wkt (∂Ψ), source  (particle files made from a release)
 
 All writes are atomic: the file is written beside the target under a temporary name, then renamed.
@@ -38,11 +40,23 @@ def write_h5_groups(h5, parts: ParticleSet, attrs: dict | None = None, group: st
     g = h5.require_group(group)
     for f in parts.schema:
         a = parts[f.name]
-        d = g.create_dataset(f.name, data=a)
+        if len(a) > 1 and _uniform(a):
+            # every element the same (zero velocity, one material): an HDF5 fill value, no data blocks
+            # written; readers get the full array of that value
+            d = g.create_dataset(f.name, shape=a.shape, dtype=a.dtype, fillvalue=a.flat[0])
+        else:
+            d = g.create_dataset(f.name, data=a)
         d.attrs["unit"] = f.unit
         d.attrs["components"] = ",".join(f.components)
         d.attrs["doc"] = f.doc
     return g
+
+
+def _uniform(a) -> bool:
+    first = a.flat[0]
+    if a.dtype.kind == "f" and not np.isfinite(first):
+        return False
+    return bool(np.all(a == first))
 
 
 def _root_attrs(h5, parts, attrs):

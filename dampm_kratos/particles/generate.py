@@ -24,6 +24,9 @@ from .particleset import ParticleSet
 from .schema import COLUMNS
 from . import sampling as smp
 
+#: a lattice whose count is off the requested n by more than this fraction is re-spaced once
+COUNT_TOLERANCE = 0.002
+
 #: peak memory of generation relative to the output arrays (measured by the benchmark)
 PEAK_FACTOR = 3.0
 
@@ -91,10 +94,14 @@ def sample(zone, terrain, ps) -> smp.Samples:
         return smp.gradient(zone.polygon, n, lambda x, y: terrain.interpolate(terrain.slope, x, y),
                             ps.refine_slope, ps.refine_factor)
     s = target_spacing(zone, ps)
-    f = smp.lattice if ps.sampling == "lattice" else (lambda poly, sp: smp.jitter(poly, sp, ps.seed))
+    if ps.sampling == "lattice":
+        fused = None if zone.exact is not None else (zone.thickness, zone.x0, zone.y0, zone.dx, zone.dy)
+        f = lambda poly, sp: smp.lattice(poly, sp, fused)  # noqa: E731
+    else:
+        f = lambda poly, sp: smp.jitter(poly, sp, ps.seed)  # noqa: E731
     out = f(zone.polygon, s)
-    if ps.n is not None and len(out.area) != ps.n:
-        # boundary cells add particles: one secant step on the spacing towards the requested count
+    if ps.n is not None and abs(len(out.area) - ps.n) > COUNT_TOLERANCE * ps.n:
+        # cut cells on ∂Ψ add particles: one secant step on the spacing towards the requested count
         s2 = s * math.sqrt(len(out.area) / ps.n)
         out2 = f(zone.polygon, s2)
         if abs(len(out2.area) - ps.n) < abs(len(out.area) - ps.n):
@@ -136,8 +143,11 @@ def generate_columns(terrain, zone, ps, check=None, *, progress=None):
 
     t0 = time.perf_counter()
     pos = samples.position
-    height = np.empty(n)
-    zone.thickness_at(pos[:, 0], pos[:, 1], out=height)
+    if samples.height is not None:
+        height = samples.height  # interpolated in the sampling pass (fused lattice kernel)
+    else:
+        height = np.empty(n)
+        zone.thickness_at(pos[:, 0], pos[:, 1], out=height)
     t["interpolation"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -150,8 +160,9 @@ def generate_columns(terrain, zone, ps, check=None, *, progress=None):
         area = (vol_total / n) / height
     arrays = {"position": pos, "area": area, "height": height,
               "volume": np.empty(n), "mass": np.empty(n), "stress": np.empty((n, 3)),
-              "id": np.arange(n, dtype=np.int64)}
-    column_state(height, area, ps.density, ps.earth_pressure, GRAVITY, arrays["mass"], arrays["volume"], arrays["stress"])
+              "id": np.empty(n, dtype=np.int64), "material": np.empty(n, dtype=np.int32)}
+    column_state(height, area, ps.density, ps.earth_pressure, GRAVITY, arrays["mass"], arrays["volume"],
+                 arrays["stress"], arrays["id"], 0, arrays["material"], ps.material_id)
     vel = np.empty((n, 2))
     if ps.velocity_field is not None:
         from ..expr import Expression
@@ -162,9 +173,6 @@ def generate_columns(terrain, zone, ps, check=None, *, progress=None):
         vel[:, 0] = ps.velocity[0]
         vel[:, 1] = ps.velocity[1]
     arrays["velocity"] = vel
-    mat = np.empty(n, dtype=np.int32)
-    mat.fill(ps.material_id)
-    arrays["material"] = mat
     parts = ParticleSet(COLUMNS, arrays)
     t["state"] = time.perf_counter() - t0
 

@@ -21,7 +21,8 @@ import math
 import numpy as np
 
 from ..errors import InputError
-from ..kernels.columns import lattice_positions
+from ..kernels.columns import lattice_columns
+from ..kernels.interp import bilinear
 
 
 @dataclasses.dataclass
@@ -42,6 +43,7 @@ class Samples:
     area: np.ndarray
     spacing: float
     boundary: int = 0
+    height: np.ndarray | None = None  #: bilinear heights, when the sampler was asked to fill them (fused pass)
 
 
 @dataclasses.dataclass
@@ -82,13 +84,18 @@ def _rasterize(geom, lat: Lattice, all_touched=False):
 def _split_cells(polygon, lat: Lattice):
     """Interior mask and the cut cells (row, col) of a lattice against Ψ."""
     import shapely
-    from scipy.ndimage import binary_dilation
-    edge = _rasterize(shapely.boundary(polygon), lat, all_touched=True).astype(bool)
-    edge = binary_dilation(edge, structure=np.ones((3, 3), bool))
-    inside = _rasterize(polygon, lat).astype(bool)
-    interior = inside & ~edge
-    rr, cc = np.nonzero(edge)
-    return interior.view(np.uint8), rr, cc
+    edge = _rasterize(shapely.boundary(polygon), lat, all_touched=True)
+    r0, c0 = np.nonzero(edge)
+    # grow the cells touched by ∂Ψ by one cell in each direction (a safety margin for GDAL's line walk)
+    d = np.array([-1, 0, 1])
+    rr = (r0[:, None, None] + d[None, :, None] + 0 * d[None, None, :]).ravel()
+    cc = (c0[:, None, None] + 0 * d[None, :, None] + d[None, None, :]).ravel()
+    ok = (rr >= 0) & (rr < lat.rows) & (cc >= 0) & (cc < lat.cols)
+    flat = np.unique(rr[ok] * lat.cols + cc[ok])
+    rr, cc = flat // lat.cols, flat % lat.cols
+    interior = _rasterize(polygon, lat)
+    interior[rr, cc] = 0
+    return interior, rr, cc
 
 
 def _cut_cells(polygon, lat: Lattice, rr, cc):
@@ -101,8 +108,16 @@ def _cut_cells(polygon, lat: Lattice, rr, cc):
     return cut[keep], area[keep], rr[keep], cc[keep]
 
 
-def lattice(polygon, spacing: float) -> Samples:
-    """Regular lattice sampling of Ψ (see the module docstring)."""
+def lattice(polygon, spacing: float, thickness=None) -> Samples:
+    """Regular lattice sampling of Ψ (see the module docstring).
+
+    Parameters
+    ----------
+    polygon : shapely Polygon or MultiPolygon
+    spacing : float, m
+    thickness : tuple (field, x0, y0, dx, dy), optional
+        A nodal field to interpolate bilinearly at the particles in the same pass (fills ``height``).
+    """
     import shapely
     lat = Lattice.over(polygon.bounds, spacing)
     interior, rr, cc = _split_cells(polygon, lat)
@@ -111,12 +126,16 @@ def lattice(polygon, spacing: float) -> Samples:
     n = n_in + len(cut)
     pos = np.empty((n, 2))
     area = np.empty(n)
-    lattice_positions(interior, lat.xmin, lat.ymax, spacing, pos[:n_in])
-    area[:n_in] = spacing * spacing
+    height = np.empty(n) if thickness is not None else None
+    field, gx0, gy0, gdx, gdy = thickness if thickness is not None else (np.zeros((2, 2)), 0.0, 0.0, 1.0, 1.0)
+    lattice_columns(interior, lat.xmin, lat.ymax, spacing, field, gx0, gy0, gdx, gdy, thickness is not None,
+                    pos[:n_in], area[:n_in], height[:n_in] if height is not None else area[:0])
     if len(cut):
         pos[n_in:] = shapely.get_coordinates(shapely.centroid(cut))
         area[n_in:] = carea
-    return Samples(pos, area, spacing, len(cut))
+        if height is not None:
+            bilinear(field, pos[n_in:, 0], pos[n_in:, 1], x0=gx0, y0=gy0, dx=gdx, dy=gdy, out=height[n_in:])
+    return Samples(pos, area, spacing, len(cut), height)
 
 
 def jitter(polygon, spacing: float, seed: int = 0) -> Samples:
