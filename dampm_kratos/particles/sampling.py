@@ -99,11 +99,20 @@ def _split_cells(polygon, lat: Lattice):
 
 
 def _cut_cells(polygon, lat: Lattice, rr, cc):
-    """Exact ``cell ∩ Ψ`` of the candidate cells: (geometries, areas) of the non-empty ones."""
+    """Exact ``cell ∩ Ψ`` of the candidate cells: (geometries, areas, rows, cols) of the non-empty ones.
+
+    Candidates wholly inside Ψ (a prepared-geometry test) keep their box; only the cells that ∂Ψ
+    really cuts are intersected.
+    """
     import shapely
     shapely.prepare(polygon)
-    cut = shapely.intersection(lat.boxes(rr, cc), polygon)
-    area = shapely.area(cut)
+    boxes = lat.boxes(rr, cc)
+    full = shapely.contains_properly(polygon, boxes)
+    touch = ~full & shapely.intersects(polygon, boxes)
+    cut = boxes.copy()
+    cut[touch] = shapely.intersection(boxes[touch], polygon)
+    area = np.where(full, lat.s * lat.s, 0.0)
+    area[touch] = shapely.area(cut[touch])
     keep = area > 1e-12 * lat.s * lat.s
     return cut[keep], area[keep], rr[keep], cc[keep]
 

@@ -1,0 +1,20 @@
+#!/usr/bin/env bash
+# Create or refresh .venv with this package and everything it needs, from PyPI only.
+# Re-runs are cheap: the install is skipped while pyproject.toml is unchanged.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python3}
+if ! "$PY" -c 'import sys; sys.exit(sys.version_info < (3, 10))' 2>/dev/null; then
+  echo "bootstrap: Python >= 3.10 is needed (set PYTHON=/path/to/python3.x)" >&2; exit 1
+fi
+stamp=.venv/.installed-$(sha256sum pyproject.toml | cut -c1-16)
+if [ ! -f "$stamp" ]; then
+  if [ ! -x .venv/bin/python ]; then
+    "$PY" -m venv .venv || { echo "bootstrap: 'python3 -m venv' failed; on Debian: apt-get install python3-venv" >&2; exit 1; }
+  fi
+  echo "bootstrap: installing into .venv (first run takes a few minutes)..." >&2
+  .venv/bin/python -m pip install -q --upgrade pip
+  .venv/bin/python -m pip install -q -e '.[mpich,kratos,test]'
+  rm -f .venv/.installed-*
+  touch "$stamp"
+fi
