@@ -4,7 +4,6 @@ files) written at test time into ``tmp_path``. No test here depends on ../shared
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import numpy as np
@@ -160,9 +159,10 @@ class GisInputs:
         path.write_text(toml_text(data))
         return path
 
-    def case_dict(self, dtm, release, *, n=2000, **sections):
-        """The ``{section: table}`` of a particles case writing only HDF5 (no PNG, to stay fast)."""
-        data = {"terrain": {"path": str(dtm)}, "release": {"path": str(release)},
+    def case_dict(self, dtm_path, release_path, *, n=2000, **sections):
+        """The ``{section: table}`` of a particles case writing only HDF5 (no PNG, to stay fast);
+        ``sections`` (``terrain={...}``, ``release={...}``...) add or replace keys."""
+        data = {"terrain": {"path": str(dtm_path)}, "release": {"path": str(release_path)},
                 "particles": {"n": n}, "output": {"formats": ["h5"]}}
         for name, table in sections.items():
             data.setdefault(name, {}).update(table)
@@ -173,7 +173,3 @@ class GisInputs:
 def gis(tmp_path):
     """:class:`GisInputs` writing into this test's ``tmp_path``."""
     return GisInputs(tmp_path)
-
-
-def rel_close(a, b, tol):
-    return math.isclose(a, b, rel_tol=tol)

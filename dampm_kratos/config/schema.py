@@ -49,9 +49,9 @@ def key(default=dataclasses.MISSING, *, doc: str, kind: str = "float", dim: str 
     return dataclasses.field(default=default, metadata=meta)
 
 
-def _suggest(name, names):
+def _suggest(name, names, prefix=""):
     close = difflib.get_close_matches(name, names, n=1)
-    return f"did you mean '{close[0]}'?" if close else f"known keys: {', '.join(sorted(names))}"
+    return f"did you mean '{prefix}{close[0]}'?" if close else f"known keys: {', '.join(sorted(names))}"
 
 
 class Section:
@@ -70,7 +70,7 @@ class Section:
         for k in data:
             if k not in fields:
                 raise InputError(f"unknown key '{name}.{k}'", file=file, field=f"{name}.{k}",
-                                 fix=_suggest(k, list(fields)))
+                                 fix=_suggest(k, list(fields), prefix=f"{name}."))
         values = {}
         for fname, f in fields.items():
             dotted = f"{name}.{fname}"
@@ -149,10 +149,10 @@ def _check_range(v, meta, key, file):
     if lo is not None and (v < lo or (meta["lo_open"] and v == lo)):
         rel = ">" if meta["lo_open"] else ">="
         raise InputError(f"value {v:g} {unit}".rstrip() + f" is out of range: it must be {rel} {lo:g}",
-                         file=file, field=key)
+                         file=file, field=key, fix=f"set {key} to a value {rel} {lo:g} {unit}".rstrip())
     if hi is not None and v > hi:
         raise InputError(f"value {v:g} {unit}".rstrip() + f" is out of range: it must be <= {hi:g}",
-                         file=file, field=key)
+                         file=file, field=key, fix=f"set {key} to a value <= {hi:g} {unit}".rstrip())
 
 
 def read_toml(path) -> dict:

@@ -138,9 +138,9 @@ def release_file_crs(path):
     if path.suffix.lower() in VECTOR_SUFFIXES:
         if path.suffix.lower() == ".shp" and not path.with_suffix(".prj").exists():
             return None
-        return read_features(path)[1]
+        return read_features(path, field="release.path")[1]
     if path.exists():
-        with _open_raster(path) as src:
+        with _open_raster(path, "release.path") as src:
             return src.crs
     return None
 
@@ -224,7 +224,7 @@ def _nodes_in(polygon, terrain):
 def _from_polygons(terrain, section):
     import shapely
     path = Path(section.path)
-    feats, crs = read_features(path, crs=section.crs)
+    feats, crs = read_features(path, crs=section.crs, field="release.path")
     polys = [(i, f) for i, f in enumerate(feats) if f.geometry.geom_type in ("Polygon", "MultiPolygon")]
     if not polys:
         kinds = sorted({f.geometry.geom_type for f in feats}) or ["no features"]
@@ -307,7 +307,7 @@ def _from_raster(terrain, section, kind):
     from rasterio.features import shapes
     import shapely
     path = Path(section.path)
-    with _open_raster(path) as src:
+    with _open_raster(path, "release.path") as src:
         _check_orientation(src.transform, path)
         crs = src.crs if src.crs is not None else (parse_crs(section.crs, field="release.crs", file=path)
                                                    if section.crs else terrain.crs)
@@ -373,7 +373,7 @@ def _from_expression(terrain, section, func):
     else:
         desc = f"h(x, y) = {getattr(func, '__name__', 'callable')}"
     if section.path is not None:
-        feats, crs = read_features(section.path, crs=section.crs)
+        feats, crs = read_features(section.path, crs=section.crs, field="release.path")
         polys = [f.geometry for f in feats if f.geometry.geom_type in ("Polygon", "MultiPolygon")]
         if not polys:
             raise InputError("no polygons in the file", file=section.path, field="release.path")

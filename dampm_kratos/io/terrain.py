@@ -122,22 +122,22 @@ class Terrain:
         return cls(np.asarray(f(X, Y), dtype=float) * np.ones_like(X), x0, y0, dx, dy, CRS.from_user_input(crs))
 
 
-def _open_raster(path):
+def _open_raster(path, field=None):
     import rasterio
     from rasterio.errors import RasterioIOError
     path = Path(path)
     if not path.exists():
-        raise InputError("file not found", file=path, fix="check the path")
+        raise InputError("file not found", file=path, field=field, fix="check the path")
     try:
         return rasterio.open(path)
     except RasterioIOError as exc:
-        raise InputError(f"not a raster that GDAL can read ({exc})", file=path,
+        raise InputError(f"not a raster that GDAL can read ({exc})", file=path, field=field,
                          fix="give a GeoTIFF (.tif) or an ESRI ASCII grid (.asc)") from None
 
 
-def raster_crs(path):
-    """The CRS a raster declares, or None (an ESRI ASCII grid without .prj)."""
-    with _open_raster(path) as src:
+def raster_crs(path, *, field=None):
+    """The CRS a raster declares, or None (an ESRI ASCII grid without .prj); ``field`` names the key in errors."""
+    with _open_raster(path, field) as src:
         return src.crs
 
 
@@ -203,7 +203,7 @@ def read_terrain(path, *, crs=None, bbox=None, window=None, nodata: str = "error
     from rasterio.windows import Window, from_bounds
 
     path = Path(path)
-    with _open_raster(path) as src:
+    with _open_raster(path, "terrain.path") as src:
         src_crs = src.crs
         if src_crs is None:
             if crs is None:
@@ -216,7 +216,8 @@ def read_terrain(path, *, crs=None, bbox=None, window=None, nodata: str = "error
         if src_crs.is_geographic and not reproject:
             raise InputError(f"the DTM is in a geographic CRS ({src_crs.to_string()}, degrees); the solver needs metres",
                              file=path, field="crs",
-                             fix="reproject it: set terrain.reproject = 'utm' (or 'EPSG:<metric code>'), "
+                             fix="reproject it: set terrain.reproject = 'utm' (or 'EPSG:<metric code>') with "
+                                 "terrain.nodata = 'outside' for the corners the reprojected grid leaves empty, "
                                  "or run gdalwarp -t_srs EPSG:<code> IN OUT")
         if reproject:
             arr, valid, transform, dst_crs = _reproject(src, src_crs, reproject, path)

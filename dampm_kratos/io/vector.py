@@ -34,7 +34,7 @@ class Feature:
     z: np.ndarray | None = None
 
 
-def read_features(path, *, crs=None):
+def read_features(path, *, crs=None, field=None):
     """Read every feature of a vector file.
 
     Parameters
@@ -43,6 +43,8 @@ def read_features(path, *, crs=None):
         ``.shp`` (with ``.shx``, ``.dbf`` and ideally ``.prj``), ``.geojson`` or ``.json``.
     crs : str or CRS, optional
         CRS to assume when the file names none.
+    field : str, optional
+        The case key that gave the path (``release.path``...), named in errors.
 
     Returns
     -------
@@ -51,14 +53,14 @@ def read_features(path, *, crs=None):
     """
     path = Path(path)
     if not path.exists():
-        raise InputError("file not found", file=path, fix="check the path")
+        raise InputError("file not found", file=path, field=field, fix="check the path")
     suffix = path.suffix.lower()
     if suffix == ".shp":
-        feats, file_crs = _read_shapefile(path)
+        feats, file_crs = _read_shapefile(path, field)
     elif suffix in (".geojson", ".json"):
-        feats, file_crs = _read_geojson(path)
+        feats, file_crs = _read_geojson(path, field)
     else:
-        raise InputError(f"unknown vector format '{suffix}'", file=path,
+        raise InputError(f"unknown vector format '{suffix}'", file=path, field=field,
                          fix="give an ESRI Shapefile (.shp) or GeoJSON (.geojson)")
     if file_crs is None and crs is not None:
         from .terrain import parse_crs
@@ -66,7 +68,7 @@ def read_features(path, *, crs=None):
     return feats, file_crs
 
 
-def _read_shapefile(path):
+def _read_shapefile(path, field=None):
     import shapefile  # pyshp
     import shapely
     from rasterio.crs import CRS
@@ -74,7 +76,7 @@ def _read_shapefile(path):
     try:
         reader = shapefile.Reader(str(path))
     except Exception as exc:  # pyshp raises its own ShapefileException and OSError
-        raise InputError(f"cannot read the Shapefile ({exc})", file=path,
+        raise InputError(f"cannot read the Shapefile ({exc})", file=path, field=field,
                          fix="a Shapefile needs its .shp, .shx and .dbf files side by side") from None
     crs = None
     prj = path.with_suffix(".prj")
@@ -97,14 +99,15 @@ def _read_shapefile(path):
     return feats, crs
 
 
-def _read_geojson(path):
+def _read_geojson(path, field=None):
     import shapely
     from rasterio.crs import CRS
 
     try:
         data = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(f"not valid GeoJSON ({exc})", file=path) from None
+        raise InputError(f"not valid GeoJSON ({exc})", file=path, field=field,
+                         fix="give a GeoJSON FeatureCollection of polygons") from None
     crs = CRS.from_epsg(4326)
     member = data.get("crs") if isinstance(data, dict) else None
     if member:

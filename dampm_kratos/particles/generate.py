@@ -72,7 +72,7 @@ def load_terrain(terrain_section, release_section=None):
     crs = ts.crs
     if crs is None and release_section is not None and release_section.path is not None:
         from ..io.terrain import raster_crs
-        if ts.path.exists() and raster_crs(ts.path) is None and release_section.path.exists():
+        if ts.path.exists() and raster_crs(ts.path, field="terrain.path") is None and release_section.path.exists():
             from ..io.release import release_file_crs
             crs = release_file_crs(release_section.path)
     return read_terrain(ts.path, crs=crs, bbox=ts.bbox, window=ts.window, nodata=ts.nodata, reproject=ts.reproject)
