@@ -213,7 +213,7 @@ def gradient(polygon, n: int, slope_at, threshold: float, factor: int) -> Sample
     """
     import shapely
     base = math.sqrt(polygon.area / n)
-    for _ in range(3):  # the steep fraction depends on the base spacing only weakly
+    for it in range(3):  # the steep fraction depends on the base spacing only weakly
         lat = Lattice.over(polygon.bounds, base)
         interior, rr, cc = _split_cells(polygon, lat)
         r, c = np.nonzero(interior)
@@ -222,8 +222,8 @@ def gradient(polygon, n: int, slope_at, threshold: float, factor: int) -> Sample
         steep = slope_at(xc, yc) > threshold
         frac = steep.sum() * base * base / polygon.area
         new = math.sqrt(polygon.area * (1 + frac * (factor * factor - 1)) / n)
-        if abs(new - base) < 1e-3 * base:
-            break
+        if abs(new - base) < 1e-3 * base or it == 2:
+            break  # keep ``base`` the spacing of ``lat``: the cells below are that lattice's
         base = new
     cut, carea, _, _ = _cut_cells(polygon, lat, rr, cc)
     sub = base / factor

@@ -1,0 +1,171 @@
+"""Sections of a run case (``dampm run``): a particles case plus ``[time]``, ``[solver]``,
+``[rheology]``, ``[outputs]`` and ``[checkpoint]``.
+
+A rheology preset from ``solvers/<name>.toml`` can be named with ``rheology.preset``; keys given in the
+case override the preset's.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+from ..errors import InputError
+from .cases import CheckSection, OutputSection, ParticlesCase, ParticlesSection, ReleaseSection, TerrainSection
+from .schema import Section, apply_overrides, config_hash, key, read_toml
+
+RHEOLOGIES = ("frictionless", "coulomb", "voellmy", "bingham", "herschel_bulkley")
+PRESET_DIR = Path(__file__).resolve().parents[2] / "solvers"
+
+
+@dataclasses.dataclass
+class TimeSection(Section):
+    end: float = key(doc="end time of the run", dim="time", lo=0.0, lo_open=True)
+    cfl: float = key(0.4, doc="CFL number: dt = cfl * cell / max(|v| + sqrt(g h))", lo=0.0, lo_open=True, hi=1.0)
+    dt_max: float = key(0.2, doc="largest time step", dim="time", lo=0.0, lo_open=True)
+    dt_min: float = key(1e-6, doc="smallest time step: below it the run stops with a checkpoint", dim="time", lo=0.0, lo_open=True)
+    stop_energy_fraction: float = key(0.0, doc="stop when the kinetic energy falls below this fraction of its peak (0: never)", lo=0.0, hi=1.0)
+    stop_after: float = key(1.0, doc="the energy criterion applies only after this time", dim="time", lo=0.0)
+
+
+@dataclasses.dataclass
+class SolverSection(Section):
+    shape: str = key("linear", doc="shape functions: linear (the paper's) or quadratic (B-splines)", kind="str",
+                     choices=("linear", "quadratic"))
+    flip: float = key(0.95, doc="FLIP fraction of the PIC/FLIP velocity blend (0: PIC, 1: FLIP)", lo=0.0, hi=1.0)
+    earth_pressure: str = key("constant", doc="constant K (rheology.k_earth) or savage_hutter (active/passive from phi and delta)",
+                              kind="str", choices=("constant", "savage_hutter"))
+    k_earth: float = key(1.0, doc="earth-pressure coefficient K when constant", lo=0.0)
+    phi: float = key(0.6108652381980153, doc="internal friction angle (Savage-Hutter K)", dim="angle", lo=0.0, hi=1.5707963267948966)
+    delta: float = key(0.4363323129985824, doc="bed friction angle (Savage-Hutter K)", dim="angle", lo=0.0, hi=1.5707963267948966)
+    curvature: bool = key(False, doc="add the centrifugal term u.H.u to the basal normal stress", kind="bool")
+    start: Path | None = key(None, doc="start from this particle file (.h5 of columns) instead of generating particles", kind="path")
+    gravity: float = key(9.81, doc="gravity", dim="acceleration", lo=0.0)
+
+    def validate(self, *, name, file=None):
+        if self.earth_pressure == "savage_hutter" and self.delta > self.phi:
+            raise InputError(f"Savage-Hutter K needs delta <= phi (delta {math.degrees(self.delta):.1f} deg, "
+                             f"phi {math.degrees(self.phi):.1f} deg)", file=file, field=f"{name}.delta")
+
+
+@dataclasses.dataclass
+class RheologySection(Section):
+    preset: str | None = key(None, doc="name of a preset in solvers/ (e.g. 'voellmy_snow'); case keys override it", kind="str")
+    model: str = key("voellmy", doc="basal rheology", kind="str", choices=RHEOLOGIES)
+    mu: float = key(0.155, doc="Coulomb friction coefficient (coulomb, voellmy)", lo=0.0)
+    xi: float = key(4000.0, doc="Voellmy turbulent friction", dim="acceleration", lo=0.0, lo_open=True)
+    tau_y: float = key(0.0, doc="yield stress (bingham, herschel_bulkley)", dim="pressure", lo=0.0)
+    viscosity: float = key(0.0, doc="viscosity (bingham) or consistency k [Pa s^n] (herschel_bulkley)", dim="viscosity", lo=0.0)
+    exponent: float = key(1.0, doc="flow index n (herschel_bulkley)", lo=0.0, lo_open=True)
+
+
+@dataclasses.dataclass
+class OutputsSection(Section):
+    dir: Path | None = key(None, doc="output folder (default: out/ beside the case file; --out DIR)", kind="path")
+    snapshot_interval: float = key(0.0, doc="particle snapshots (VTU series) every this much simulated time (0: none)", dim="time", lo=0.0)
+    arrival_threshold: float = key(0.01, doc="thickness that counts as arrival for the first-arrival raster", dim="length", lo=0.0, lo_open=True)
+    progress_interval: float = key(2.0, doc="wall-clock seconds between progress lines", dim="time", lo=0.0)
+    png: bool = key(True, doc="write PNG maps of the peak fields", kind="bool")
+
+
+@dataclasses.dataclass
+class CheckpointSection(Section):
+    interval: float = key(0.0, doc="checkpoint every this much simulated time (0: only at the end and on SIGTERM)", dim="time", lo=0.0)
+    wall_interval: float = key(0.0, doc="checkpoint every this many wall-clock seconds (0: off)", dim="time", lo=0.0)
+    keep: int = key(0, doc="keep only the newest this many checkpoints (0: keep all)", kind="int", lo=0)
+
+
+RUN_ONLY = {"time": TimeSection, "solver": SolverSection, "rheology": RheologySection,
+            "outputs": OutputsSection, "checkpoint": CheckpointSection}
+#: keys that may differ between a checkpoint's case and the restarted case
+RESTART_MUTABLE = ("time.end", "time.stop_energy_fraction", "time.stop_after", "outputs.", "checkpoint.",
+                   "output.", "solver.start", "check.")
+
+
+@dataclasses.dataclass
+class RunCase:
+    """A validated run case (see the module docstring)."""
+
+    terrain: TerrainSection
+    release: ReleaseSection | None
+    particles: ParticlesSection | None
+    check: CheckSection
+    output: OutputSection
+    time: TimeSection
+    solver: SolverSection
+    rheology: RheologySection
+    outputs: OutputsSection
+    checkpoint: CheckpointSection
+    source: Path | None = None
+    overrides: list = dataclasses.field(default_factory=list)
+
+    SECTIONS = {**ParticlesCase.SECTIONS, **RUN_ONLY}
+
+    @classmethod
+    def from_dict(cls, data, *, file=None, base=None, overrides=()):
+        from .schema import _suggest
+        data = apply_overrides(dict(data), overrides)
+        for name in data:
+            if name not in cls.SECTIONS:
+                raise InputError(f"unknown section [{name}]", file=file, field=name,
+                                 fix=_suggest(name, sorted(cls.SECTIONS)))
+        base = Path(base) if base is not None else (Path(file).resolve().parent if file else Path.cwd())
+        rh = dict(data.get("rheology", {}))
+        if rh.get("preset"):
+            preset = PRESET_DIR / f"{rh['preset']}.toml"
+            if not preset.exists():
+                names = sorted(p.stem for p in PRESET_DIR.glob("*.toml"))
+                raise InputError(f"unknown rheology preset '{rh['preset']}'", file=file, field="rheology.preset",
+                                 fix=f"choose one of {', '.join(names)} (files in solvers/)")
+            pdata = read_toml(preset).get("rheology", {})
+            rh = {**pdata, **rh}
+        data["rheology"] = rh
+        if "time" not in data:
+            raise InputError("missing section [time]", file=file, field="time", fix="add [time] with end = 60 (seconds)")
+        sec = {}
+        for name, s in cls.SECTIONS.items():
+            optional = name not in ("terrain", "time")
+            if name in ("release", "particles"):
+                continue
+            if name not in data and not optional:
+                raise InputError(f"missing section [{name}]", file=file, field=name)
+            sec[name] = s.from_dict(data.get(name, {}), name=name, file=file, base=base)
+        start = sec["solver"].start
+        for name in ("release", "particles"):
+            if name in data:
+                sec[name] = cls.SECTIONS[name].from_dict(data[name], name=name, file=file, base=base)
+            elif start is None:
+                raise InputError(f"missing section [{name}]", file=file, field=name,
+                                 fix="add it, or start from a particle file with solver.start = \"particles.h5\"")
+            else:
+                sec[name] = None
+        return cls(**sec, source=Path(file).resolve() if file else None, overrides=list(overrides))
+
+    @classmethod
+    def load(cls, path, overrides=()):
+        return cls.from_dict(read_toml(path), file=path, overrides=overrides)
+
+    def particles_case(self) -> ParticlesCase:
+        return ParticlesCase(self.terrain, self.release, self.particles, self.check, self.output, self.source,
+                             self.overrides)
+
+    def resolved(self) -> dict:
+        return {name: getattr(self, name).to_dict() for name in self.SECTIONS if getattr(self, name) is not None}
+
+    def hash(self) -> str:
+        return config_hash(self.resolved())
+
+    def physics_hash(self) -> str:
+        """Hash of the keys a restart must not change (everything except end time and outputs)."""
+        return config_hash(physics_part(self.resolved()))
+
+
+def physics_part(resolved: dict) -> dict:
+    out = {}
+    for sec, keys in resolved.items():
+        for k, v in keys.items():
+            dotted = f"{sec}.{k}"
+            if any(dotted == m or (m.endswith(".") and dotted.startswith(m)) for m in RESTART_MUTABLE):
+                continue
+            out[dotted] = v
+    return out

@@ -1,0 +1,333 @@
+"""One explicit DAMPM step and the solver state, over any decomposition.
+
+A step (see docs/physics.md):
+
+1. global reductions: particle extent and CFL speed ``max(|v| + sqrt(g h))`` → time step and active box;
+2. strip boundaries from the global particle histogram (rebalancing) and **migrate** particles;
+3. **P2G** of mass, momentum, volume and internal force on the local box; **halo sum**;
+4. nodal update (gravity along the terrain, surface constraint, implicit basal resistance);
+   **ghost fill**;
+5. **G2P**: velocity (PIC/FLIP), position, area, thickness, stress;
+6. material that left the DTM (or reached nodata) is removed and booked as outflow;
+7. peak fields and the time-series row.
+
+The physics sees only the :class:`~dampm_kratos.parallel.Decomposition` interface.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from ..errors import DampmError
+from ..kernels import mpm
+from ..parallel.decomposition import HALO, SerialDecomposition, strip_bounds
+from ..particles.particleset import ParticleSet
+from ..particles.schema import COLUMNS
+
+#: smallest strip width in cells (halos reach only the next strip)
+MIN_STRIP = 2 * HALO + 1
+#: columns kept away from the DTM edge so that every stencil lies on the grid [cells]
+EDGE = 1
+
+
+class SolverFault(DampmError):
+    """The run cannot continue (time step collapse, non-finite state)."""
+
+    def __init__(self, message, *, details=None):
+        super().__init__(message)
+        self.details = details or {}
+
+
+@dataclasses.dataclass
+class TerrainFields:
+    """Terrain arrays the kernels read: gradient, Hessian and the valid-cell mask of the DTM grid."""
+
+    dzdx: np.ndarray
+    dzdy: np.ndarray
+    hxx: np.ndarray
+    hxy: np.ndarray
+    hyy: np.ndarray
+    valid_cell: np.ndarray   # (ny-1, nx-1): all four nodes hold data
+
+    @classmethod
+    def from_terrain(cls, t):
+        hxy, hxx = np.gradient(t.dzdx, t.dy, t.dx)
+        hyy, _ = np.gradient(t.dzdy, t.dy, t.dx)
+        v = t.valid
+        vc = v[:-1, :-1] & v[1:, :-1] & v[:-1, 1:] & v[1:, 1:]
+        return cls(np.ascontiguousarray(t.dzdx), np.ascontiguousarray(t.dzdy), np.ascontiguousarray(hxx),
+                   np.ascontiguousarray(0.5 * (hxy + np.gradient(t.dzdy, t.dx, axis=1))), np.ascontiguousarray(hyy), vc)
+
+
+@dataclasses.dataclass
+class Peaks:
+    """Peak fields on the whole DTM grid (nodes), accumulated over the active boxes."""
+
+    thickness: np.ndarray
+    speed: np.ndarray
+    pressure: np.ndarray
+    arrival: np.ndarray
+
+    @classmethod
+    def zeros(cls, shape):
+        return cls(np.zeros(shape), np.zeros(shape), np.zeros(shape), np.full(shape, np.inf))
+
+    def as_dict(self):
+        return dataclasses.asdict(self)
+
+
+class Solver:
+    """DAMPM state on one rank and the step that advances it.
+
+    Parameters
+    ----------
+    terrain : Terrain
+    particles : ParticleSet of kind 'columns'
+        This rank's particles (all of them on one rank).
+    physics : Physics
+    decomposition : Decomposition, optional
+    time, step : float, int
+        Simulated time [s] and step count of the state.
+    outflow_mass : float, kg
+        Mass removed at the DTM boundary so far (global).
+    peaks : Peaks, optional
+    arrival_threshold : float, m
+    """
+
+    def __init__(self, terrain, particles: ParticleSet, physics, decomposition=None, *, time=0.0, step=0,
+                 outflow_mass=0.0, peaks=None, arrival_threshold=0.01, peak_ke=0.0):
+        self.terrain = terrain
+        self.tf = TerrainFields.from_terrain(terrain)
+        self.phys = physics
+        self.dec = decomposition or SerialDecomposition()
+        self.p = particles
+        self.time = float(time)
+        self.step_count = int(step)
+        self.outflow_mass = float(outflow_mass)
+        self.peak_ke = float(peak_ke)
+        self.peaks = peaks or Peaks.zeros(terrain.shape)
+        self.arrival_threshold = arrival_threshold
+        self.dt = 0.0
+        self.box = None
+        self._initial_stress()
+
+    # --- helpers ---------------------------------------------------------------------------------
+    def _cells(self, pos):
+        t = self.terrain
+        ci = np.floor((pos[:, 0] - t.x0) / t.dx).astype(np.int64)
+        cj = np.floor((pos[:, 1] - t.y0) / t.dy).astype(np.int64)
+        return cj, ci
+
+    def _initial_stress(self):
+        """σ = −P I from the current thickness and slope (the generator's flat-ground value is replaced)."""
+        t = self.terrain
+        if not len(self.p):
+            return
+        ph = self.phys
+        pos = self.p["position"]
+        mpm.stress_reference(pos, self.p["height"], self.p["stress"], self.tf.dzdx, self.tf.dzdy,
+                             gx0=t.x0, gy0=t.y0, dx=t.dx, dy=t.dy, j0=0, i0=0, order=1, rho=ph.rho, g=ph.g,
+                             k_earth=ph.k_earth if ph.k_act < 0 else 1.0)
+
+    def remove_outside(self):
+        """Remove particles off the DTM (or on nodata cells); returns the mass removed on this rank."""
+        if not len(self.p):
+            return 0.0
+        t = self.terrain
+        cj, ci = self._cells(self.p["position"])
+        inside = (ci >= EDGE) & (ci <= t.nx - 2 - EDGE) & (cj >= EDGE) & (cj <= t.ny - 2 - EDGE)
+        ok = inside.copy()
+        ok[inside] = self.tf.valid_cell[cj[inside], ci[inside]]
+        ok &= np.isfinite(self.p["position"]).all(axis=1)
+        if ok.all():
+            return 0.0
+        gone = float(self.p["mass"][~ok].sum())
+        self.p = self.p.subset(ok)
+        return gone
+
+    # --- reductions ------------------------------------------------------------------------------
+    def _extent_and_speed(self):
+        """Global active box (node ranges) and CFL speed, from one max-reduction."""
+        pos = self.p["position"]
+        if len(pos):
+            v = self.p["velocity"]
+            speed = np.sqrt(v[:, 0] ** 2 + v[:, 1] ** 2) + np.sqrt(self.phys.g * np.maximum(self.p["height"], 0.0))
+            loc = np.array([speed.max(), -pos[:, 0].min(), pos[:, 0].max(), -pos[:, 1].min(), pos[:, 1].max(),
+                            float(len(pos))])
+        else:
+            loc = np.array([0.0, -np.inf, -np.inf, -np.inf, -np.inf, 0.0])
+        g = self.dec.allreduce(loc, "max")
+        return g
+
+    def active_box(self, ext):
+        """Node box ``(j0, j1, i0, i1)`` (half-open) under the particles, with margin."""
+        t = self.terrain
+        i0 = int(math.floor((-ext[1] - t.x0) / t.dx)) - HALO
+        i1 = int(math.floor((ext[2] - t.x0) / t.dx)) + 2 + HALO
+        j0 = int(math.floor((-ext[3] - t.y0) / t.dy)) - HALO
+        j1 = int(math.floor((ext[4] - t.y0) / t.dy)) + 2 + HALO
+        return max(j0, 0), min(j1, t.ny), max(i0, 0), min(i1, t.nx)
+
+    def rebalance(self, act):
+        """Strip bounds from the global histogram of particle cells along the longer axis; migrate."""
+        dec = self.dec
+        j0, j1, i0, i1 = act
+        if dec.size == 1:
+            dec.set_bounds(0, np.array([i0, i1]))
+            return
+        axis = 0 if (i1 - i0) >= (j1 - j0) else 1
+        lo, hi = (i0, i1) if axis == 0 else (j0, j1)
+        n_ax = self.terrain.nx if axis == 0 else self.terrain.ny
+        need = dec.size * MIN_STRIP
+        if hi - lo < need:
+            if n_ax < need:
+                raise SolverFault(f"the DTM is {n_ax} nodes across, too narrow for {dec.size} ranks "
+                                  f"(each strip needs {MIN_STRIP} nodes)")
+            hi = min(n_ax, lo + need)
+            lo = hi - need
+        cj, ci = self._cells(self.p["position"])
+        c = ci if axis == 0 else cj
+        hist = np.bincount(np.clip(c - lo, 0, hi - lo - 1), minlength=hi - lo).astype(np.int64)
+        hist = dec.allreduce(hist, "sum")
+        bounds = strip_bounds(hist, lo, hi, dec.size, MIN_STRIP)
+        dec.set_bounds(axis, bounds)
+        arrays = {k: a for k, a in self.p.items()}
+        moved = dec.migrate(arrays, c)
+        if moved is not arrays:
+            self.p = ParticleSet(COLUMNS, moved)
+
+    def local_box(self, act):
+        """This rank's grid box ``(j0, i0, ny, nx)`` in global node indices."""
+        j0, j1, i0, i1 = act
+        if self.dec.size > 1:
+            lo, hi = self.dec.own_range()
+            if self.dec.axis == 0:
+                i0, i1 = max(lo - HALO, 0), min(hi + HALO, self.terrain.nx)
+            else:
+                j0, j1 = max(lo - HALO, 0), min(hi + HALO, self.terrain.ny)
+        return j0, i0, j1 - j0, i1 - i0
+
+    # --- the step ----------------------------------------------------------------------------------
+    def time_step(self, speed, limit=None):
+        t = self.terrain
+        ph = self.phys
+        dt = ph.dt_max if speed <= 0 else min(ph.dt_max, ph.cfl * min(t.dx, t.dy) / speed)
+        if limit is not None and limit > 0:
+            dt = min(dt, limit)
+        return dt
+
+    def advance(self, limit=None):
+        """Advance one step (at most ``limit`` seconds); returns the time-series row (global values)."""
+        ph = self.phys
+        t = self.terrain
+        tf = self.tf
+        ext = self._extent_and_speed()
+        if ext[5] == 0:
+            raise SolverFault("no material left in the domain (all of it flowed out)")
+        dt = self.time_step(ext[0], limit)
+        if dt < ph.dt_min and (limit is None or dt < limit):
+            raise SolverFault(f"the time step collapsed to {dt:.3g} s (< time.dt_min = {ph.dt_min:g} s) at "
+                              f"t = {self.time:.4g} s; the fastest material moves at {ext[0]:.4g} m/s",
+                              details=self._fastest())
+        act = self.active_box(ext)
+        self.rebalance(act)
+        self.box = box = self.local_box(act)
+        j0, i0, ny, nx = box
+        gx0, gy0 = t.x0 + i0 * t.dx, t.y0 + j0 * t.dy
+        G = np.zeros((6, ny, nx))
+        gm, gpx, gpy, gfx, gfy, gvol = G
+        p = self.p
+        pos, vel = p["position"], p["velocity"]
+        mpm.p2g(pos, vel, p["mass"], p["volume"], p["area"], p["stress"], gx0=gx0, gy0=gy0, dx=t.dx, dy=t.dy,
+                order=ph.order, grid_mass=gm, grid_px=gpx, grid_py=gpy, grid_fx=gfx, grid_fy=gfy, grid_vol=gvol)
+        self.dec.halo_sum(G, box)
+        V = np.empty((4, ny, nx))
+        mpm.grid_update(gm, gpx, gpy, gfx, gfy, gvol, tf.dzdx, tf.dzdy, tf.hxx, tf.hxy, tf.hyy, j0=j0, i0=i0,
+                        dt=dt, g=ph.g, dx=t.dx, dy=t.dy, rho=ph.rho, model=ph.model, mu=ph.mu, xi=ph.xi,
+                        tau_y=ph.tau_y, eta=ph.eta, n_hb=ph.n_hb, curvature=ph.curvature,
+                        out_vx=V[0], out_vy=V[1], out_dvx=V[2], out_dvy=V[3])
+        self.dec.ghost_fill(V, box)
+        mpm.g2p(pos, vel, p["volume"], p["area"], p["height"], p["stress"], tf.dzdx, tf.dzdy, V[0], V[1], V[2],
+                V[3], gx0=gx0, gy0=gy0, dx=t.dx, dy=t.dy, j0=j0, i0=i0, order=ph.order, dt=dt, flip=ph.flip,
+                rho=ph.rho, g=ph.g, k_earth=ph.k_earth, k_act=ph.k_act, k_pass=ph.k_pass)
+        self.time += dt
+        self.step_count += 1
+        self.dt = dt
+        self._peaks(gm, gvol, V, box)
+        gone = self.remove_outside()
+        return self._row(gone)
+
+    def _peaks(self, gm, gvol, V, box):
+        j0, i0, ny, nx = box
+        t = self.terrain
+        h = gvol / (t.dx * t.dy)
+        sp = np.hypot(V[0], V[1])
+        sl = (slice(j0, j0 + ny), slice(i0, i0 + nx))
+        pk = self.peaks
+        np.maximum(pk.thickness[sl], h, out=pk.thickness[sl])
+        np.maximum(pk.speed[sl], np.where(gm > 0, sp, 0.0), out=pk.speed[sl])
+        np.maximum(pk.pressure[sl], np.where(gm > 0, self.phys.rho * sp * sp, 0.0), out=pk.pressure[sl])
+        arr = pk.arrival[sl]
+        new = (h >= self.arrival_threshold) & ~np.isfinite(arr)
+        arr[new] = self.time
+
+    def _row(self, gone_local):
+        p = self.p
+        m = p["mass"]
+        v = p["velocity"]
+        pos = p["position"]
+        if len(p):
+            sp2 = v[:, 0] ** 2 + v[:, 1] ** 2
+            bad = 0.0 if (np.isfinite(pos).all() and np.isfinite(v).all()) else 1.0
+            sums = np.array([m.sum(), 0.5 * float(m @ sp2), gone_local, bad, float(m @ pos[:, 0]),
+                             float(m @ pos[:, 1])])
+            mx = np.array([math.sqrt(sp2.max()) if len(sp2) else 0.0])
+        else:
+            sums = np.zeros(6)
+            mx = np.zeros(1)
+        sums = self.dec.allreduce(sums, "sum")
+        mx = self.dec.allreduce(mx, "max")
+        self.outflow_mass += sums[2]
+        if sums[3] > 0:
+            raise SolverFault(f"non-finite state at t = {self.time:.4g} s (step {self.step_count})",
+                              details=self._nonfinite())
+        mass = sums[0]
+        ke = sums[1]
+        self.peak_ke = max(self.peak_ke, ke)
+        cx, cy = (sums[4] / mass, sums[5] / mass) if mass > 0 else (float("nan"), float("nan"))
+        return {"time": self.time, "dt": self.dt, "step": self.step_count, "mass": mass,
+                "outflow": self.outflow_mass, "kinetic_energy": ke, "max_speed": float(mx[0]),
+                "centroid_x": cx, "centroid_y": cy}
+
+    def _fastest(self):
+        if not len(self.p):
+            return {}
+        v = self.p["velocity"]
+        k = int(np.argmax(np.hypot(v[:, 0], v[:, 1])))
+        return {"id": int(self.p["id"][k]), "position": self.p["position"][k].tolist(),
+                "velocity": v[k].tolist(), "height": float(self.p["height"][k])}
+
+    def _nonfinite(self):
+        bad = ~(np.isfinite(self.p["position"]).all(1) & np.isfinite(self.p["velocity"]).all(1))
+        return {"count_on_rank": int(bad.sum()), "ids": self.p["id"][bad][:20].tolist()}
+
+    # --- global views --------------------------------------------------------------------------------
+    def gather_particles(self, root=0):
+        """All particles on ``root`` sorted by id (None elsewhere)."""
+        parts = self.dec.gather({k: a for k, a in self.p.items()}, root)
+        if parts is None:
+            return None
+        arrays = {k: np.concatenate([d[k] for d in parts]) for k in parts[0]}
+        order = np.argsort(arrays["id"], kind="stable")
+        return ParticleSet(COLUMNS, {k: a[order] for k, a in arrays.items()})
+
+    def global_peaks(self):
+        """Peak fields reduced over ranks (valid on every rank)."""
+        pk = self.peaks
+        if self.dec.size == 1:
+            return pk
+        arrival = -self.dec.allreduce(-pk.arrival, "max")
+        return Peaks(self.dec.allreduce(pk.thickness, "max"), self.dec.allreduce(pk.speed, "max"),
+                     self.dec.allreduce(pk.pressure, "max"), arrival)

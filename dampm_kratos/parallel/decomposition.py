@@ -1,0 +1,268 @@
+"""Domain decomposition of the *active* region of the DTM grid into strips, and the MPM exchanges.
+
+The active region is the box of grid nodes under the particles plus a margin; it is recomputed every
+step from global reductions of the particle extent, so the cost of a step follows the flow, not the
+DTM. It is cut into strips along its longer axis, one per rank, at cell boundaries chosen so that each
+strip holds about the same number of particles (:func:`strip_bounds`); strips are recut every few
+steps as the flow moves (rebalancing).
+
+Ownership: along the strip axis, rank ``r`` owns the grid cells and nodes ``[b_r, b_{r+1})`` and the
+particles whose cell index lies there. Its local grid adds ``HALO`` nodes on each side. The three MPM
+exchanges, by name:
+
+- :meth:`Decomposition.halo_sum` after particle-to-grid: the accumulations on halo nodes are sent to
+  the neighbour that owns them and added there;
+- :meth:`Decomposition.ghost_fill` before grid-to-particle: owners send the updated values of their
+  nodes into the neighbours' halo nodes;
+- :meth:`Decomposition.migrate` after the position update: particles that left the strip go to the
+  rank that owns their new cell.
+
+Global reductions (:meth:`allreduce`) are correct on ranks that hold no particles. Physics code sees
+only this interface; :class:`SerialDecomposition` is the one-rank implementation whose exchanges do
+nothing.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+#: halo width in nodes on each side of a strip (covers the 3 x 3 stencil of quadratic B-splines)
+HALO = 2
+
+
+def strip_bounds(cells: np.ndarray, lo: int, hi: int, nranks: int, min_width: int) -> np.ndarray:
+    """Cut the cell range ``[lo, hi)`` into ``nranks`` strips of about equal particle counts.
+
+    Parameters
+    ----------
+    cells : ndarray of int, shape (m,)
+        Particle count per cell index ``lo .. hi-1`` along the strip axis (a histogram).
+    lo, hi : int
+        Cell range of the active box.
+    nranks : int
+    min_width : int
+        Smallest strip width in cells (halos must reach only the next strip).
+
+    Returns
+    -------
+    ndarray of int, shape (nranks + 1,)
+        Strip boundaries ``b_0 = lo < b_1 < ... < b_n = hi`` (plain numpy, testable without MPI).
+    """
+    width = hi - lo
+    if nranks == 1:
+        return np.array([lo, hi])
+    if width < nranks * min_width:
+        # a very narrow active box: give the excess ranks empty-but-valid strips at the far end
+        hi = lo + nranks * min_width
+        width = hi - lo
+        cells = np.concatenate([cells, np.zeros(width - len(cells), cells.dtype)])
+    cum = np.concatenate([[0], np.cumsum(cells)])
+    total = cum[-1]
+    b = [lo]
+    for r in range(1, nranks):
+        target = total * r / nranks
+        k = int(np.searchsorted(cum, target, side="left"))
+        k = max(k, b[-1] - lo + min_width)                 # at least min_width after the previous cut
+        k = min(k, width - (nranks - r) * min_width)       # leave room for the remaining strips
+        b.append(lo + k)
+    b.append(hi)
+    return np.asarray(b, dtype=np.int64)
+
+
+class Decomposition:
+    """Interface of a decomposition (see the module docstring). ``comm`` is None on one rank."""
+
+    rank = 0
+    size = 1
+
+    # --- reductions ----------------------------------------------------------------------------
+    def allreduce(self, value, op: str = "sum"):
+        raise NotImplementedError
+
+    def bcast(self, obj, root: int = 0):
+        raise NotImplementedError
+
+    def gather(self, obj, root: int = 0):
+        raise NotImplementedError
+
+    def barrier(self):
+        pass
+
+    def abort(self, code: int = 1):
+        raise SystemExit(code)
+
+    # --- geometry ------------------------------------------------------------------------------
+    def set_bounds(self, axis: int, bounds: np.ndarray):
+        """Adopt strip boundaries (global cell indices along ``axis``)."""
+        self.axis = int(axis)
+        self.bounds = np.asarray(bounds, dtype=np.int64)
+
+    def owner_of(self, cell_index: np.ndarray) -> np.ndarray:
+        """Rank owning each cell index along the strip axis."""
+        r = np.searchsorted(self.bounds, cell_index, side="right") - 1
+        return np.clip(r, 0, self.size - 1)
+
+    def own_range(self):
+        """``[b_r, b_{r+1})`` of this rank."""
+        return int(self.bounds[self.rank]), int(self.bounds[self.rank + 1])
+
+    # --- the three exchanges -----------------------------------------------------------------------
+    def halo_sum(self, arrays, box):
+        raise NotImplementedError
+
+    def ghost_fill(self, arrays, box):
+        raise NotImplementedError
+
+    def migrate(self, arrays: dict, cell_index: np.ndarray) -> dict:
+        raise NotImplementedError
+
+
+class SerialDecomposition(Decomposition):
+    """One rank: reductions return their argument, exchanges do nothing."""
+
+    def __init__(self):
+        self.axis = 0
+        self.bounds = np.array([-(2 ** 62), 2 ** 62])
+
+    def allreduce(self, value, op="sum"):
+        return value
+
+    def bcast(self, obj, root=0):
+        return obj
+
+    def gather(self, obj, root=0):
+        return [obj]
+
+    def halo_sum(self, arrays, box):
+        return None
+
+    def ghost_fill(self, arrays, box):
+        return None
+
+    def migrate(self, arrays, cell_index):
+        return arrays
+
+
+class MPIDecomposition(Decomposition):
+    """Strips over MPI ranks (mpi4py)."""
+
+    def __init__(self, comm):
+        from mpi4py import MPI
+        self._MPI = MPI
+        self.comm = comm
+        self.rank = comm.Get_rank()
+        self.size = comm.Get_size()
+        self.axis = 0
+        self.bounds = np.array([-(2 ** 62)] + [0] * (self.size - 1) + [2 ** 62])
+
+    def allreduce(self, value, op="sum"):
+        MPI = self._MPI
+        mop = {"sum": MPI.SUM, "max": MPI.MAX, "min": MPI.MIN}[op]
+        if isinstance(value, np.ndarray):
+            out = np.empty_like(value)
+            self.comm.Allreduce(np.ascontiguousarray(value), out, op=mop)
+            return out
+        return self.comm.allreduce(value, op=mop)
+
+    def bcast(self, obj, root=0):
+        return self.comm.bcast(obj, root=root)
+
+    def gather(self, obj, root=0):
+        return self.comm.gather(obj, root=root)
+
+    def barrier(self):
+        self.comm.Barrier()
+
+    def abort(self, code=1):
+        self.comm.Abort(code)
+
+    # Local grid box: along the strip axis, nodes [own_lo - HALO, own_hi + HALO); ``box`` is the
+    # tuple (j0, i0, ny, nx) of the local grid in global node indices.
+    def _slices(self, box, lo_nodes, hi_nodes):
+        j0, i0, ny, nx = box
+        if self.axis == 0:   # strips along x: columns
+            return (slice(None), slice(lo_nodes - i0, hi_nodes - i0))
+        return (slice(lo_nodes - j0, hi_nodes - j0), slice(None))
+
+    def halo_sum(self, arrays, box):
+        """Add the halo-node accumulations into the owners' nodes (neighbours only)."""
+        lo, hi = self.own_range()
+        left, right = self.rank - 1, self.rank + 1
+        reqs = []
+        bufs = {}
+        # what I send: my halo nodes [lo-HALO, lo) to the left, [hi, hi+HALO) to the right
+        send_l = np.stack([a[self._slices(box, lo - HALO, lo)] for a in arrays]) if left >= 0 else None
+        send_r = np.stack([a[self._slices(box, hi, hi + HALO)] for a in arrays]) if right < self.size else None
+        recv_l = np.empty_like(send_r if send_r is not None else send_l) if left >= 0 else None
+        recv_r = np.empty_like(send_l if send_l is not None else send_r) if right < self.size else None
+        if left >= 0:
+            recv_l = np.empty_like(np.stack([a[self._slices(box, lo, lo + HALO)] for a in arrays]))
+            reqs.append(self.comm.Isend(np.ascontiguousarray(send_l), dest=left, tag=11))
+            reqs.append(self.comm.Irecv(recv_l, source=left, tag=12))
+        if right < self.size:
+            recv_r = np.empty_like(np.stack([a[self._slices(box, hi - HALO, hi)] for a in arrays]))
+            reqs.append(self.comm.Isend(np.ascontiguousarray(send_r), dest=right, tag=12))
+            reqs.append(self.comm.Irecv(recv_r, source=right, tag=11))
+        self._MPI.Request.Waitall(reqs)
+        # the left neighbour's right halo covers my first HALO owned nodes, and vice versa
+        if left >= 0:
+            for a, r in zip(arrays, recv_l):
+                a[self._slices(box, lo, lo + HALO)] += r
+        if right < self.size:
+            for a, r in zip(arrays, recv_r):
+                a[self._slices(box, hi - HALO, hi)] += r
+        del bufs
+
+    def ghost_fill(self, arrays, box):
+        """Overwrite halo nodes with the owners' values."""
+        lo, hi = self.own_range()
+        left, right = self.rank - 1, self.rank + 1
+        reqs = []
+        if left >= 0:
+            send_l = np.ascontiguousarray(np.stack([a[self._slices(box, lo, lo + HALO)] for a in arrays]))
+            recv_l = np.empty_like(send_l)
+            reqs.append(self.comm.Isend(send_l, dest=left, tag=21))
+            reqs.append(self.comm.Irecv(recv_l, source=left, tag=22))
+        if right < self.size:
+            send_r = np.ascontiguousarray(np.stack([a[self._slices(box, hi - HALO, hi)] for a in arrays]))
+            recv_r = np.empty_like(send_r)
+            reqs.append(self.comm.Isend(send_r, dest=right, tag=22))
+            reqs.append(self.comm.Irecv(recv_r, source=right, tag=21))
+        self._MPI.Request.Waitall(reqs)
+        if left >= 0:
+            for a, r in zip(arrays, recv_l):
+                a[self._slices(box, lo - HALO, lo)] = r
+        if right < self.size:
+            for a, r in zip(arrays, recv_r):
+                a[self._slices(box, hi, hi + HALO)] = r
+
+    def migrate(self, arrays, cell_index):
+        """Send each particle to the rank owning its cell; returns this rank's arrays (same keys)."""
+        owner = self.owner_of(cell_index)
+        if self.size == 1:
+            return arrays
+        order = np.argsort(owner, kind="stable")
+        counts = np.bincount(owner, minlength=self.size)
+        if counts[self.rank] == len(owner) and self.allreduce(int(len(owner) - counts[self.rank]), "sum") == 0:
+            return arrays
+        splits = np.cumsum(counts)[:-1]
+        out = []
+        for k, a in arrays.items():
+            out.append((k, np.split(a[order], splits)))
+        send = [{k: parts[r] for k, parts in out} for r in range(self.size)]
+        recv = self.comm.alltoall(send)
+        return {k: np.concatenate([d[k] for d in recv]) for k in arrays}
+
+
+def make_decomposition(use_mpi: bool | None = None) -> Decomposition:
+    """The MPI decomposition when running under mpiexec with more than one rank, else the serial one."""
+    import os
+    if use_mpi is False:
+        return SerialDecomposition()
+    env = any(k in os.environ for k in ("PMI_RANK", "PMI_SIZE", "OMPI_COMM_WORLD_SIZE", "PMIX_RANK", "MPI_LOCALNRANKS"))
+    if not env and not use_mpi:
+        return SerialDecomposition()
+    from mpi4py import MPI
+    comm = MPI.COMM_WORLD
+    if comm.Get_size() == 1:
+        return SerialDecomposition()
+    return MPIDecomposition(comm)
