@@ -111,6 +111,32 @@ def cmd_particles(a) -> int:
     return 0
 
 
+def cmd_run(a) -> int:
+    from .config.run import RunCase
+    from .dampm.run import Run
+    from .parallel.decomposition import make_decomposition
+    dec = make_decomposition()
+    tag = f"[dampm r{dec.rank}/{dec.size}]" if dec.size > 1 else "[dampm]"
+    say = (lambda m: None) if a.quiet else (lambda m: print(f"{tag} {m}", file=sys.stderr, flush=True))
+    overrides = list(a.set or [])
+    if a.n is not None:
+        overrides.append(f"particles.n={a.n}")
+    case = RunCase.load(a.case, overrides)
+    out = Path(a.out) if a.out else (case.outputs.dir or (Path(a.case).resolve().parent / "out"))
+    try:
+        summary = Run(case, out, restart=a.restart, force=a.force, progress=say, decomposition=dec).run()
+    except Exception as exc:
+        if dec.size > 1:
+            # one failing rank aborts the whole job with its message instead of hanging the others
+            kind = "error" if isinstance(exc, DampmError) else f"internal error ({type(exc).__name__})"
+            print(f"{tag} {kind}: {exc}", file=sys.stderr, flush=True)
+            dec.abort(EXIT_INPUT if isinstance(exc, InputError) else 1)
+        raise
+    if a.json and summary is not None:
+        print(json.dumps(summary, default=str))
+    return 0
+
+
 def cmd_info(a) -> int:
     from .info import format_text, summarize
     s = summarize(a.file)
@@ -144,6 +170,30 @@ PARTICLES_HELP = textwrap.dedent("""\
 
     exit codes: 0 done, 2 bad input (the message names the file, the key and a fix),
                 3 conservation check failed (check.tolerance / check.exact_tolerance).
+    """)
+
+RUN_HELP = textwrap.dedent("""\
+    Depth-averaged MPM runout over the DTM (Savage-Hutter type balance, basal rheologies frictionless,
+    coulomb, voellmy, bingham, herschel_bulkley; linear or quadratic B-spline shape functions; CFL time
+    step). The case holds the sections of a particles case (so --set particles.n=... applies) plus
+    [time] (end [s], cfl...), [solver], [rheology] (or rheology.preset from solvers/), [outputs],
+    [checkpoint]. Physics: docs/physics.md; validation: docs/validation.md.
+
+    Parallel: mpiexec -n N dampm run CASE partitions the active region (where the material is) into
+    strips balanced by particle count, rebalanced as the flow moves.
+
+    Outputs under --out DIR: timeseries.csv, peak_thickness/peak_speed/peak_pressure/arrival_time .tif
+    (GeoTIFF, the DTM's CRS) and .png, snapshots/ (ParaView .pvd + .vtu), checkpoints/ckpt_<step>.h5
+    (at checkpoint.interval of simulated time, checkpoint.wall_interval of wall time, on SIGTERM, and
+    at the end), run.json.
+
+    examples:
+      dampm run cases/alr_runout/case.toml
+      mpiexec -n 2 dampm run cases/alr_runout/case.toml --out runs/alr
+      dampm run cases/alr_runout/case.toml --out runs/alr --restart latest --set time.end=120
+      dampm info runs/alr --json
+
+    exit codes: 0 done, 2 bad input or a run that cannot continue (message names where), 130 interrupted.
     """)
 
 INFO_HELP = textwrap.dedent("""\
@@ -211,6 +261,18 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--json", action="store_true", help="print the report (totals, errors, timings) as JSON")
     g.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
     q.set_defaults(func=cmd_particles)
+
+    q = sub.add_parser("run", help="depth-averaged MPM runout (MPI-parallel: mpiexec -n N dampm run CASE)",
+                       description=RUN_HELP, formatter_class=_Formatter)
+    q.add_argument("case", help="TOML run case: [terrain], [release], [particles] (or solver.start), [time], ...")
+    q.add_argument("--out", metavar="DIR", help="output folder (default: out/ beside the case file)")
+    q.add_argument("--restart", metavar="latest|PATH", help="continue from the newest checkpoint in DIR, or from PATH")
+    q.add_argument("--force", action="store_true", help="restart even if the checkpoint's case differs")
+    q.add_argument("--n", type=_int_like, metavar="N", help="number of particles (particles.n)")
+    q.add_argument("--set", action="append", metavar="KEY=VALUE", help="override any case key, e.g. time.end=60")
+    q.add_argument("--json", action="store_true", help="print the run summary as JSON")
+    q.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
+    q.set_defaults(func=cmd_run)
 
     q = sub.add_parser("info", help="summary of any file dampm writes", description=INFO_HELP,
                        formatter_class=_Formatter)

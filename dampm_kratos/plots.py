@@ -80,3 +80,36 @@ def particles_figure(path, terrain, parts, polygon=None, *, title="", margin=0.1
         fig.savefig(tmp, format="png", bbox_inches="tight")
     plt.close(fig)
     return path
+
+
+def peak_maps(folder, terrain, peaks, *, margin=10):
+    """PNG maps of the peak fields over a hillshade (one file per field), cropped to where material went."""
+    import matplotlib.pyplot as plt
+    from pathlib import Path
+    folder = Path(folder)
+    wet = peaks.thickness > 0
+    if not wet.any():
+        return []
+    jj, ii = np.nonzero(wet)
+    j0, j1 = max(jj.min() - margin, 0), min(jj.max() + margin, terrain.ny - 1)
+    i0, i1 = max(ii.min() - margin, 0), min(ii.max() + margin, terrain.nx - 1)
+    ext = (terrain.x[i0] - 0.5 * terrain.dx, terrain.y[j0] - 0.5 * terrain.dy,
+           terrain.x[i1] + 0.5 * terrain.dx, terrain.y[j1] + 0.5 * terrain.dy)
+    out = []
+    arrival = np.where(np.isfinite(peaks.arrival), peaks.arrival, np.nan)
+    for name, field, label, cmap in (("peak_thickness", peaks.thickness, "peak flow thickness [m]", "viridis"),
+                                     ("peak_speed", peaks.speed, "peak speed [m/s]", "magma"),
+                                     ("peak_pressure", peaks.pressure / 1e3, "peak pressure ρv² [kPa]", "inferno"),
+                                     ("arrival_time", arrival, "first arrival [s]", "cividis")):
+        fig, ax = _figure(terrain, label, ext)
+        data = np.where(wet, field, np.nan)
+        im = ax.imshow(data, origin="lower", cmap=cmap, alpha=0.85, interpolation="nearest",
+                       extent=(terrain.footprint[0], terrain.footprint[2], terrain.footprint[1], terrain.footprint[3]))
+        cb = fig.colorbar(im, ax=ax, shrink=0.8)
+        cb.set_label(label)
+        path = folder / f"{name}.png"
+        with atomic_path(path, suffix=".png") as tmp:
+            fig.savefig(tmp, format="png", bbox_inches="tight")
+        plt.close(fig)
+        out.append(path)
+    return out

@@ -1,0 +1,477 @@
+#!/usr/bin/env python
+"""Figure 8 of the paper: time of Algorithm 1 against the number of particles, on one core.
+
+Case (paper, Section 4.1): the release is the whole 100 x 100 m image, the thickness
+``h = 1 + 2 exp(-((x-50)^2 + (y-50)^2)/150)`` given as a 100 x 100 nodal image
+(``release.interpolate = true``: bilinear interpolation at the particles, as for a raster).
+
+For each N, ``--reps`` FRESH subprocesses (so that allocating and first-touching the output counts);
+in each: imports, an untimed warm-up run (loads the numba cache, GDAL, HDF5), then one timed run:
+
+- ``sampling``       lattice over Ψ incl. point-in-polygon (rasterisation and cut cells on ∂Ψ); with a
+                     nodal thickness the bilinear interpolation is fused into this pass;
+- ``interpolation``  the interpolation stage proper (≈ 0 here: fused above);
+- ``state``          volume, mass, stress, ids, velocity (allocation and first touch of most output arrays);
+- ``checks``         totals against the input data and the exact integral, finiteness;
+- ``write_shm``      HDF5 to /dev/shm (RAM), ``write_disk`` HDF5 to a disk folder (page cache, no fsync).
+
+``total_shm = sampling + interpolation + state + checks + write_shm`` is the figure compared with the
+target (4·10^6 particles in ≤ 0.5 s). Peak RSS (``getrusage``) is compared with the output arrays'
+``nbytes``. A second, "warm" run in the same process (memory already mapped once) is reported apart.
+
+Usage::
+
+    .venv/bin/python benchmarks/bench_particles.py            # full: N = 1e4 ... 1.6e7, 3 reps
+    .venv/bin/python benchmarks/bench_particles.py --quick    # N <= 4e5, writes *_quick files
+
+Writes ``benchmarks/results/particles.json``, ``benchmarks/results/particles_fig8.png`` and the
+section "Algorithm 1 (particles)" of ``benchmarks/RESULTS.md``.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+RESULTS = HERE / "results"
+
+NS_FULL = [10_000, 40_000, 100_000, 400_000, 1_000_000, 4_000_000, 16_000_000]
+NS_QUICK = [10_000, 40_000, 100_000, 400_000]
+EXPR = "1 + 2*exp(-((x-50)**2 + (y-50)**2)/150)"
+STAGES = ["sampling", "interpolation", "state", "checks"]
+PAPER = {"n": 4_000_000, "seconds": 25.0, "machine": "Intel Core i7-1255U, 1.70 GHz, 16 GB (paper, Section 4.1)"}
+TARGET = {"n": 4_000_000, "seconds": 0.5}
+SINGLE_THREAD_ENV = {"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
+                     "MKL_NUM_THREADS": "1", "GDAL_NUM_THREADS": "1"}
+#: variants of the environment each N is run under: the package as shipped, and numpy's transparent
+#: huge pages switched off (``NUMPY_MADVISE_HUGEPAGE=0``), which changes first-touch cost, not results
+VARIANTS = {"default": {}, "no_thp": {"NUMPY_MADVISE_HUGEPAGE": "0"}}
+
+
+def case_dict(n: int) -> dict:
+    return {"terrain": {"expression": "0*x", "extent": [0, 0, 100, 100], "cell": 1.0},
+            "release": {"expression": EXPR, "interpolate": True},
+            "particles": {"n": int(n)}, "output": {"formats": ["h5"]}}
+
+
+# ----------------------------------------------------------------------------------------------------
+# worker: one fresh process, one N
+# ----------------------------------------------------------------------------------------------------
+
+def _status_kb(key: str) -> int:
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith(key + ":"):
+                return int(line.split()[1])
+    return -1
+
+
+def _maxrss_bytes() -> int:
+    import resource
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # kB on Linux
+
+
+def _run_once(n: int, shm_dir: Path, disk_dir: Path, tag: str) -> dict:
+    """One Algorithm 1 run as ``dampm particles`` does it (pipeline.run_particles, HDF5 only)."""
+    from dampm_kratos.config.cases import ParticlesCase
+    from dampm_kratos.io.particle_files import write_h5
+    from dampm_kratos.io.release import build_release
+    from dampm_kratos.particles.generate import generate_columns, load_terrain
+
+    case = ParticlesCase.from_dict(case_dict(n))
+    t0 = time.perf_counter()
+    terrain = load_terrain(case.terrain, case.release)
+    zone = build_release(terrain, case.release)
+    setup = time.perf_counter() - t0
+
+    c0 = time.process_time()
+    w0 = time.perf_counter()
+    parts, report = generate_columns(terrain, zone, case.particles, case.check)
+    attrs = {"crs": terrain.crs, "config": case.resolved(), "config_hash": case.hash(),
+             "overrides": case.overrides, "report": report, "density": case.particles.density,
+             "terrain_path": "generated"}
+    files = {}
+    for where, folder in (("shm", shm_dir), ("disk", disk_dir)):
+        path = folder / f"particles_{tag}_{n}_{os.getpid()}.h5"
+        t0 = time.perf_counter()
+        write_h5(path, parts, attrs, release=zone)
+        report["timings"][f"write_{where}"] = time.perf_counter() - t0
+        files[where] = path
+    wall = time.perf_counter() - w0
+    cpu = time.process_time() - c0
+    sizes = {k: p.stat().st_size for k, p in files.items()}
+    for p in files.values():
+        p.unlink()
+    t = report["timings"]
+    gen = sum(t[s] for s in STAGES)
+    return {"count": len(parts), "spacing": report["spacing"], "boundary": report["boundary_particles"],
+            "setup": setup, **{s: t[s] for s in STAGES}, "write_shm": t["write_shm"], "write_disk": t["write_disk"],
+            "generate": gen, "total_shm": gen + t["write_shm"], "total_disk": gen + t["write_disk"],
+            "wall_all": wall, "cpu_all": cpu, "nbytes": parts.nbytes, "file_bytes": sizes["shm"],
+            "errors": {k: float(v) for k, v in report["errors"].items()}, "_parts": parts}
+
+
+def worker(n: int, shm_dir: Path, disk_dir: Path, cpu: int | None, warm_pass: bool) -> dict:
+    if cpu is not None:
+        os.sched_setaffinity(0, {cpu})
+    t0 = time.perf_counter()
+    import numpy  # noqa: F401
+    import numba  # noqa: F401
+    import h5py  # noqa: F401
+    import dampm_kratos.particles.generate  # noqa: F401
+    t_import = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    w = _run_once(2_000, shm_dir, disk_dir, "warmup")  # JIT / cache load, GDAL, HDF5: not timed
+    del w["_parts"], w
+    t_warm = time.perf_counter() - t0
+    import gc
+    gc.collect()
+    try:  # reset the RSS high-water mark (VmHWM, and so getrusage's ru_maxrss) to the current RSS
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")
+        hwm_reset = True
+    except OSError:
+        hwm_reset = False
+    rss0 = _status_kb("VmRSS") * 1024
+    res = _run_once(n, shm_dir, disk_dir, "cold")
+    peak = _maxrss_bytes()
+    del res["_parts"]
+    res.update(peak_rss=peak, base_rss=rss0, hwm_reset=hwm_reset, import_s=t_import, warmup_s=t_warm,
+               peak_over_output=peak / res["nbytes"], extra_over_output=(peak - rss0) / res["nbytes"],
+               numba_threads=int(numba.config.NUMBA_NUM_THREADS), affinity=sorted(os.sched_getaffinity(0)))
+    if warm_pass:
+        again = _run_once(n, shm_dir, disk_dir, "warm")
+        del again["_parts"]
+        res["warm"] = {k: again[k] for k in ("sampling", "interpolation", "state", "checks", "write_shm",
+                                             "write_disk", "generate", "total_shm", "total_disk")}
+    return res
+
+
+# ----------------------------------------------------------------------------------------------------
+# driver
+# ----------------------------------------------------------------------------------------------------
+
+def machine_info() -> dict:
+    import h5py
+    import numba
+    import numpy
+    model = "unknown"
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    mem = None
+    try:
+        for line in open("/proc/meminfo"):
+            if line.startswith("MemTotal:"):
+                mem = int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    thp = None
+    try:
+        thp = Path("/sys/kernel/mm/transparent_hugepage/enabled").read_text().strip()
+    except OSError:
+        pass
+    virt = None
+    try:
+        virt = "hypervisor" in open("/proc/cpuinfo").read().split("flags", 2)[1].split("\n", 1)[0]
+    except (OSError, IndexError):
+        pass
+    return {"cpu_model": model, "logical_cpus": os.cpu_count(), "mem_total_bytes": mem, "hypervisor": virt,
+            "kernel": platform.release(), "python": platform.python_version(), "numpy": numpy.__version__,
+            "numba": numba.__version__, "h5py": h5py.__version__, "hdf5": h5py.version.hdf5_version,
+            "transparent_hugepage": thp, "date": datetime.datetime.now().astimezone().isoformat(timespec="seconds")}
+
+
+_PROBE = r"""
+import numpy as np, time
+t = time.perf_counter(); a = np.empty(32_000_000); a[:] = 1.0; t1 = time.perf_counter(); a[:] = 2.0
+print(t1 - t, time.perf_counter() - t1)
+"""
+
+
+def touch_probe(env_extra: dict, reps: int = 3) -> dict:
+    """First touch of 256 MB in a fresh process (page faults), against a second pass over it."""
+    first, second = [], []
+    for _ in range(reps):
+        env = {**os.environ, **SINGLE_THREAD_ENV, **env_extra}
+        out = subprocess.run([sys.executable, "-c", _PROBE], env=env, capture_output=True, text=True, check=True)
+        a, b = map(float, out.stdout.split())
+        first.append(a)
+        second.append(b)
+    return {"bytes": 256_000_000, "first_touch_s": first, "second_pass_s": second,
+            "first_touch_GBps_median": 0.256 / statistics.median(first)}
+
+
+def run_worker(n, variant, args) -> dict:
+    env = {**os.environ, **SINGLE_THREAD_ENV, **VARIANTS[variant]}
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", str(n), "--shm", str(args.shm),
+           "--disk", str(args.disk)]
+    if args.cpu is not None:
+        cmd += ["--cpu", str(args.cpu)]
+    if not args.no_warm_pass:
+        cmd += ["--warm-pass"]
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=str(ROOT))
+    if out.returncode != 0:
+        raise RuntimeError(f"worker N={n} ({variant}) failed:\n{out.stderr[-4000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+KEYS = STAGES + ["write_shm", "write_disk", "generate", "total_shm", "total_disk", "setup", "cpu_all",
+                 "wall_all", "peak_rss", "extra_over_output", "peak_over_output"]
+
+
+def summarise(runs: list[dict]) -> dict:
+    med = {k: statistics.median(r[k] for r in runs) for k in KEYS}
+    med["min_total_shm"] = min(r["total_shm"] for r in runs)
+    med["max_total_shm"] = max(r["total_shm"] for r in runs)
+    med["count"] = runs[0]["count"]
+    med["nbytes"] = runs[0]["nbytes"]
+    med["file_bytes"] = runs[0]["file_bytes"]
+    med["base_rss"] = statistics.median(r["base_rss"] for r in runs)
+    med["ns_per_particle_shm"] = 1e9 * med["total_shm"] / med["count"]
+    if all("warm" in r for r in runs):
+        med["warm"] = {k: statistics.median(r["warm"][k] for r in runs) for k in runs[0]["warm"]}
+    med["errors"] = runs[0]["errors"]
+    return med
+
+
+def scaling_slope(rows, key="total_shm", nmin=100_000):
+    import numpy as np
+    pts = [(r["count"], r[key]) for r in rows if r["count"] >= nmin]
+    if len(pts) < 2:
+        return None
+    x, y = np.log([p[0] for p in pts]), np.log([p[1] for p in pts])
+    return float(np.polyfit(x, y, 1)[0])
+
+
+def figure(result: dict, path: Path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, (ax, axm) = plt.subplots(1, 2, figsize=(12.5, 5.2), gridspec_kw={"width_ratios": [1.6, 1]})
+    rows = result["variants"]["default"]["summary"]
+    n = [r["count"] for r in rows]
+    styles = {"sampling": ("tab:blue", "sampling + point-in-polygon (+ fused bilinear)"),
+              "state": ("tab:orange", "state (volume, mass, stress, ids, velocity)"),
+              "checks": ("tab:green", "checks"), "write_shm": ("tab:purple", "HDF5 write, /dev/shm"),
+              "write_disk": ("tab:brown", "HDF5 write, disk (page cache)")}
+    for k, (c, lab) in styles.items():
+        ax.plot(n, [max(r[k], 1e-5) for r in rows], "o-", color=c, ms=4, lw=1.2, label=lab)
+    ax.plot(n, [r["total_shm"] for r in rows], "s-", color="k", lw=2.2, ms=6, label="total (write to /dev/shm)")
+    ax.plot(n, [r["total_disk"] for r in rows], "s--", color="0.45", lw=1.6, ms=5, label="total (write to disk)")
+    if "no_thp" in result["variants"]:
+        r2 = result["variants"]["no_thp"]["summary"]
+        ax.plot([r["count"] for r in r2], [r["total_shm"] for r in r2], "^:", color="tab:red", lw=1.6,
+                label="total, /dev/shm, NUMPY_MADVISE_HUGEPAGE=0")
+    if any("warm" in r for r in rows):
+        ax.plot(n, [r["warm"]["total_shm"] for r in rows], "x:", color="k", lw=1.0,
+                label="total, /dev/shm, 2nd run in the same process")
+    # linear guide through the 4e6 (or largest) total
+    ref = next((r for r in rows if r["count"] >= 4_000_000), rows[-1])
+    xs = [min(n), max(n)]
+    ax.plot(xs, [ref["total_shm"] * x / ref["count"] for x in xs], color="0.7", lw=0.8, zorder=0,
+            label="∝ N (linear)")
+    ax.plot([PAPER["n"]], [PAPER["seconds"]], "*", color="crimson", ms=16, zorder=5,
+            label=f"paper Fig. 8: ≤ 25 s at 4·10⁶ (i7-1255U)")
+    ax.plot([TARGET["n"]], [TARGET["seconds"]], "D", mfc="none", mec="crimson", ms=10, mew=1.5, zorder=5,
+            label="target: 0.5 s at 4·10⁶")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("number of particles N")
+    ax.set_ylabel("wall time [s], one core, median of %d fresh processes" % result["reps"])
+    ax.set_title("Algorithm 1 (Section 4.1 case): time per stage against N")
+    ax.grid(True, which="both", alpha=0.25)
+    ax.legend(fontsize=7.2, loc="upper left")
+    mb = 1e-6
+    axm.plot(n, [r["nbytes"] * mb for r in rows], "o-", label="output arrays (nbytes)")
+    axm.plot(n, [r["peak_rss"] * mb for r in rows], "s-", label="peak RSS (getrusage)")
+    axm.plot(n, [(r["peak_rss"] - r["base_rss"]) * mb for r in rows], "^--", label="peak RSS − RSS before the run")
+    axm.plot(n, [3 * r["nbytes"] * mb for r in rows], color="0.6", lw=0.8, label="3 × output")
+    axm.set_xscale("log")
+    axm.set_yscale("log")
+    axm.set_xlabel("number of particles N")
+    axm.set_ylabel("memory [MB]")
+    axm.set_title("peak memory")
+    axm.grid(True, which="both", alpha=0.25)
+    axm.legend(fontsize=7.5)
+    fig.suptitle(f"{result['machine']['cpu_model']}, {result['machine']['logical_cpus']} vCPU, "
+                 f"{result['machine']['date'][:10]}", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def _fmt_s(v):
+    return f"{v:.3f}" if v >= 0.0095 else (f"{v * 1e3:.2f} ms" if v >= 1e-5 else "0")
+
+
+def markdown(result: dict, command: str) -> str:
+    m = result["machine"]
+    lines = ["## Algorithm 1 (particles)", "",
+             "Figure 8 of the paper reproduced: Section 4.1 case (Ψ = the whole 100 × 100 m image, thickness "
+             "h = 1 + 2 exp(−((x−50)² + (y−50)²)/150) as a 100 × 100 nodal image, bilinearly interpolated "
+             "at the particles), lattice sampling, one core (`NUMBA_NUM_THREADS=1`, `OMP_NUM_THREADS=1`, "
+             f"pinned to CPU {result['cpu']}). Each N: {result['reps']} fresh processes, each after an "
+             "untimed warm-up run; medians. Times in seconds.", "",
+             f"- machine: {m['cpu_model']}, {m['logical_cpus']} logical CPUs, "
+             f"{(m['mem_total_bytes'] or 0) / 2**30:.0f} GiB, KVM guest: {m['hypervisor']}; Linux {m['kernel']}; "
+             f"transparent huge pages `{m['transparent_hugepage']}`",
+             f"- software: Python {m['python']}, numpy {m['numpy']}, numba {m['numba']}, h5py {m['h5py']} "
+             f"(HDF5 {m['hdf5']})",
+             f"- date: {m['date']}",
+             f"- reproduce: `{command}`", ""]
+    for variant, block in result["variants"].items():
+        rows = block["summary"]
+        title = {"default": "As shipped (numpy's default `madvise` huge pages)",
+                 "no_thp": "With `NUMPY_MADVISE_HUGEPAGE=0` (same results, cheaper first touch on this VM)"}[variant]
+        lines += [f"### {title}", "",
+                  "| N | particles | sampling | interp. | state | checks | **generate** | write /dev/shm | "
+                  "write disk | **total (shm)** | total (disk) | ns / particle (shm) | 2nd run total (shm) | "
+                  "output MB | peak RSS MB | (peak − base) / output |",
+                  "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        for r in rows:
+            warm = _fmt_s(r["warm"]["total_shm"]) if "warm" in r else "–"
+            lines.append(
+                f"| {r['n']:.1e} | {r['count']:,} | {_fmt_s(r['sampling'])} | {_fmt_s(r['interpolation'])} | "
+                f"{_fmt_s(r['state'])} | {_fmt_s(r['checks'])} | **{_fmt_s(r['generate'])}** | "
+                f"{_fmt_s(r['write_shm'])} | {_fmt_s(r['write_disk'])} | **{_fmt_s(r['total_shm'])}** | "
+                f"{_fmt_s(r['total_disk'])} | {r['ns_per_particle_shm']:.0f} | {warm} | {r['nbytes'] / 1e6:.0f} | "
+                f"{r['peak_rss'] / 1e6:.0f} | {r['extra_over_output']:.2f} |")
+        sl = block.get("slope_total_shm")
+        lines += ["", f"Log-log slope of total (shm) against N for N ≥ 10⁵: **{sl:.3f}** (1 = linear)."
+                  if sl is not None else "", ""]
+        at = next((r for r in rows if r["count"] == TARGET["n"]), None)
+        if at is not None:
+            ok = "meets" if at["total_shm"] <= TARGET["seconds"] else "misses"
+            lines += [f"At N = 4·10⁶: total {at['total_shm']:.3f} s (range {at['min_total_shm']:.3f}–"
+                      f"{at['max_total_shm']:.3f} s over the {result['reps']} processes), which {ok} the 0.5 s "
+                      f"target; the paper reports < 25 s on an i7-1255U. Generation alone "
+                      f"{at['generate']:.3f} s; a second run in the same process "
+                      f"{at['warm']['total_shm']:.3f} s." if "warm" in at else "", ""]
+    pr = result.get("touch_probe", {})
+    if pr:
+        lines += ["First-touch probe (256 MB `np.empty` + fill, fresh process, median of 3): " + ", ".join(
+            f"{k}: {v['first_touch_GBps_median']:.2f} GB/s (second pass {0.256 / statistics.median(v['second_pass_s']):.1f} GB/s)"
+            for k, v in pr.items()) + ".", ""]
+    lines += ["Notes:", "",
+              "- *sampling* includes the point-in-polygon step (rasterising Ψ and ∂Ψ on the lattice, exact "
+              "cut cells) and, because the thickness is a nodal image, the bilinear interpolation, which the "
+              "lattice kernel does in the same pass; the *interpolation* stage is then empty.",
+              "- *state* allocates and first-touches most output arrays (volume, mass, stress, ids, material, "
+              "velocity); on this VM most of its time is page faults, not arithmetic (compare the 2nd-run column).",
+              "- *write disk* goes to the page cache (no fsync), so it measures the kernel's buffered-write path "
+              "and is noisy; *write /dev/shm* is the same HDF5 write into RAM.",
+              "- *peak RSS* is `getrusage` `ru_maxrss` over the timed run (the high-water mark is reset through "
+              "`/proc/self/clear_refs` after the warm-up); it includes the interpreter and libraries (*base*, the "
+              "RSS before the timed run, ≈ 240 MB), so (peak − base) / output is the factor to compare with the "
+              "≈ 3 × goal. The HDF5 files in /dev/shm and the page cache are not part of RSS.",
+              "- reading the 100 × 100 terrain and building the release (≈ 30 ms, *setup* in the JSON) is not "
+              "in the totals.",
+              f"- raw data: `benchmarks/results/{result['json_name']}`; figure: "
+              f"`benchmarks/results/{result['fig_name']}`.", ""]
+    return "\n".join(lines)
+
+
+def update_results_md(path: Path, section: str):
+    head = "## Algorithm 1 (particles)"
+    if path.exists():
+        text = path.read_text()
+        if head in text:
+            start = text.index(head)
+            nxt = text.find("\n## ", start + len(head))
+            text = text[:start] + section.rstrip() + "\n" + (text[nxt:] if nxt >= 0 else "")
+        else:
+            text = text.rstrip() + "\n\n" + section
+    else:
+        text = "# Benchmark results\n\nMeasured figures of the benchmarks in this folder (see README.md).\n\n" + section
+    path.write_text(text.rstrip() + "\n")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="N up to 4e5 only (writes particles_quick.* files)")
+    ap.add_argument("--ns", type=lambda s: [int(float(v)) for v in s.split(",")], help="comma-separated N list")
+    ap.add_argument("--reps", type=int, default=3, help="fresh processes per N (median reported)")
+    ap.add_argument("--variants", default="default,no_thp", help="comma-separated: " + ", ".join(VARIANTS))
+    ap.add_argument("--disk", type=Path, default=HERE / "out", help="disk folder for the HDF5 write")
+    ap.add_argument("--shm", type=Path, default=Path("/dev/shm"), help="RAM folder for the HDF5 write")
+    ap.add_argument("--cpu", type=int, default=None, help="pin the workers to this CPU (default: the last one)")
+    ap.add_argument("--no-warm-pass", action="store_true", help="skip the second run in the same process")
+    ap.add_argument("--worker", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--warm-pass", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+
+    if args.worker is not None:
+        res = worker(args.worker, args.shm, args.disk, args.cpu, args.warm_pass)
+        print(json.dumps(res))
+        return 0
+
+    for k, v in SINGLE_THREAD_ENV.items():
+        os.environ.setdefault(k, v)
+    if args.cpu is None:
+        args.cpu = sorted(os.sched_getaffinity(0))[-1]
+    args.disk.mkdir(parents=True, exist_ok=True)
+    ns = args.ns or (NS_QUICK if args.quick else NS_FULL)
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    for v in variants:
+        if v not in VARIANTS:
+            ap.error(f"unknown variant {v!r}; choose from {', '.join(VARIANTS)}")
+    suffix = "_quick" if args.quick else ""
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    command = ".venv/bin/python benchmarks/bench_particles.py" + (" --quick" if args.quick else "")
+    if argv is None and len(sys.argv) > 1 and not args.quick:
+        command = ".venv/bin/python benchmarks/bench_particles.py " + " ".join(sys.argv[1:])
+    result = {"case": case_dict(0) | {"particles": {"n": "N"}}, "reps": args.reps, "cpu": args.cpu,
+              "disk_dir": str(args.disk), "shm_dir": str(args.shm), "command": command,
+              "machine": machine_info(), "paper": PAPER, "target": TARGET,
+              "json_name": f"particles{suffix}.json", "fig_name": f"particles_fig8{suffix}.png",
+              "touch_probe": {v: touch_probe(VARIANTS[v]) for v in variants}, "variants": {}}
+    t_start = time.perf_counter()
+    for variant in variants:
+        runs_by_n, summary = {}, []
+        for n in ns:
+            runs = []
+            for rep in range(args.reps):
+                r = run_worker(n, variant, args)
+                runs.append(r)
+                print(f"[{variant}] N={n:>9,} rep {rep + 1}/{args.reps}: count {r['count']:,}, "
+                      f"sampling {r['sampling']:.3f}, state {r['state']:.3f}, checks {r['checks']:.3f}, "
+                      f"write shm {r['write_shm']:.3f} / disk {r['write_disk']:.3f} -> total shm "
+                      f"{r['total_shm']:.3f} s; peak RSS {r['peak_rss'] / 1e6:.0f} MB for "
+                      f"{r['nbytes'] / 1e6:.0f} MB output", flush=True)
+            s = summarise(runs)
+            s["n"] = n
+            summary.append(s)
+            runs_by_n[str(n)] = runs
+        result["variants"][variant] = {"env": VARIANTS[variant], "summary": summary, "runs": runs_by_n,
+                                       "slope_total_shm": scaling_slope(summary),
+                                       "slope_generate": scaling_slope(summary, "generate")}
+    result["elapsed_s"] = time.perf_counter() - t_start
+    (RESULTS / result["json_name"]).write_text(json.dumps(result, indent=1))
+    figure(result, RESULTS / result["fig_name"])
+    if not args.quick:
+        update_results_md(HERE / "RESULTS.md", markdown(result, command))
+    else:
+        (RESULTS / "particles_quick.md").write_text(markdown(result, command))
+    print(f"wrote {RESULTS / result['json_name']}, {RESULTS / result['fig_name']}"
+          + ("" if args.quick else f", {HERE / 'RESULTS.md'}") + f" ({result['elapsed_s']:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
