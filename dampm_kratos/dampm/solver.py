@@ -111,6 +111,7 @@ class Solver:
         self.arrival_threshold = arrival_threshold
         self.dt = 0.0
         self.box = None
+        self._stats = None
         self._initial_stress()
 
     # --- helpers ---------------------------------------------------------------------------------
@@ -136,30 +137,26 @@ class Solver:
         if not len(self.p):
             return 0.0
         t = self.terrain
-        cj, ci = self._cells(self.p["position"])
-        inside = (ci >= EDGE) & (ci <= t.nx - 2 - EDGE) & (cj >= EDGE) & (cj <= t.ny - 2 - EDGE)
-        ok = inside.copy()
-        ok[inside] = self.tf.valid_cell[cj[inside], ci[inside]]
-        ok &= np.isfinite(self.p["position"]).all(axis=1)
-        if ok.all():
+        keep = np.empty(len(self.p), dtype=np.bool_)
+        gone, bad = mpm.outside(self.p["position"], t.x0, t.y0, t.dx, t.dy, t.nx, t.ny, EDGE, self.tf.valid_cell,
+                                keep)
+        if bad:
+            return float("nan")   # reported as a fault by _row, never booked as outflow
+        if not gone:
             return 0.0
-        gone = float(self.p["mass"][~ok].sum())
-        self.p = self.p.subset(ok)
-        return gone
+        out = float(self.p["mass"][~keep].sum())
+        self.p = self.p.subset(keep)
+        return out
 
     # --- reductions ------------------------------------------------------------------------------
     def _extent_and_speed(self):
-        """Global active box (node ranges) and CFL speed, from one max-reduction."""
-        pos = self.p["position"]
-        if len(pos):
-            v = self.p["velocity"]
-            speed = np.sqrt(v[:, 0] ** 2 + v[:, 1] ** 2) + np.sqrt(self.phys.g * np.maximum(self.p["height"], 0.0))
-            loc = np.array([speed.max(), -pos[:, 0].min(), pos[:, 0].max(), -pos[:, 1].min(), pos[:, 1].max(),
-                            float(len(pos))])
-        else:
-            loc = np.array([0.0, -np.inf, -np.inf, -np.inf, -np.inf, 0.0])
-        g = self.dec.allreduce(loc, "max")
-        return g
+        """Global CFL speed, extent and count ``[speed, -xmin, xmax, -ymin, ymax, count]`` (one max-reduction)."""
+        if self._stats is None:
+            self._stats = mpm.column_stats(self.p["position"], self.p["velocity"], self.p["mass"],
+                                           self.p["height"], self.phys.g)
+        st = self._stats
+        loc = np.array([st[6], -st[7], st[8], -st[9], st[10], float(len(self.p))])
+        return self.dec.allreduce(loc, "max")
 
     def active_box(self, ext):
         """Node box ``(j0, j1, i0, i1)`` (half-open) under the particles, with margin."""
@@ -197,6 +194,7 @@ class Solver:
         moved = dec.migrate(arrays, c)
         if moved is not arrays:
             self.p = ParticleSet(COLUMNS, moved)
+            self._stats = None
 
     def local_box(self, act):
         """This rank's grid box ``(j0, i0, ny, nx)`` in global node indices."""
@@ -274,25 +272,15 @@ class Solver:
         arr[new] = self.time
 
     def _row(self, gone_local):
-        p = self.p
-        m = p["mass"]
-        v = p["velocity"]
-        pos = p["position"]
-        if len(p):
-            sp2 = v[:, 0] ** 2 + v[:, 1] ** 2
-            bad = 0.0 if (np.isfinite(pos).all() and np.isfinite(v).all()) else 1.0
-            sums = np.array([m.sum(), 0.5 * float(m @ sp2), gone_local, bad, float(m @ pos[:, 0]),
-                             float(m @ pos[:, 1])])
-            mx = np.array([math.sqrt(sp2.max()) if len(sp2) else 0.0])
-        else:
-            sums = np.zeros(6)
-            mx = np.zeros(1)
-        sums = self.dec.allreduce(sums, "sum")
-        mx = self.dec.allreduce(mx, "max")
+        st = mpm.column_stats(self.p["position"], self.p["velocity"], self.p["mass"], self.p["height"], self.phys.g)
+        self._stats = st  # the next step's CFL speed and extent come from the same pass
+        bad = st[4] + (1.0 if not math.isfinite(gone_local) else 0.0)
+        sums = self.dec.allreduce(np.array([st[0], st[1], 0.0 if bad else gone_local, bad, st[2], st[3]]), "sum")
+        mx = self.dec.allreduce(np.array([st[5]]), "max")
         self.outflow_mass += sums[2]
         if sums[3] > 0:
-            raise SolverFault(f"non-finite state at t = {self.time:.4g} s (step {self.step_count})",
-                              details=self._nonfinite())
+            raise SolverFault(f"non-finite state at t = {self.time:.4g} s (step {self.step_count}): "
+                              f"{int(sums[3])} particles", details=self._nonfinite())
         mass = sums[0]
         ke = sums[1]
         self.peak_ke = max(self.peak_ke, ke)

@@ -459,3 +459,110 @@ def g2p(pos, vel, volume, area, height, stress, dzdx, dzdy, gvx, gvy, gdvx, gdvy
     _g2p(pos, vel, volume, area, height, stress, dzdx, dzdy, gvx, gvy, gdvx, gdvy,
          float(gx0), float(gy0), float(dx), float(dy), int(j0), int(i0), int(order), float(dt), float(flip),
          float(rho), float(g), float(k_earth), float(k_act), float(k_pass))
+
+
+# --- per-step reductions and the outflow test, one pass each ------------------------------------------
+def column_stats_reference(pos, vel, mass, height, g):
+    """Per-rank sums and extrema of a column set, in one array.
+
+    Returns
+    -------
+    ndarray, shape (11,)
+        ``[mass, kinetic energy, m x, m y, non-finite count, max |v|, max(|v| + sqrt(g h)),
+        min x, max x, min y, max y]`` (extrema ±inf on an empty set).
+    """
+    if not len(pos):
+        return np.array([0, 0, 0, 0, 0, 0, 0, np.inf, -np.inf, np.inf, -np.inf], float)
+    sp = np.hypot(vel[:, 0], vel[:, 1])
+    bad = ~(np.isfinite(pos).all(1) & np.isfinite(vel).all(1) & np.isfinite(height))
+    return np.array([mass.sum(), 0.5 * float(mass @ sp ** 2), float(mass @ pos[:, 0]), float(mass @ pos[:, 1]),
+                     float(bad.sum()), sp.max(), (sp + np.sqrt(g * np.maximum(height, 0))).max(),
+                     pos[:, 0].min(), pos[:, 0].max(), pos[:, 1].min(), pos[:, 1].max()])
+
+
+def outside_reference(pos, x0, y0, dx, dy, nx, ny, edge, valid_cell, keep):
+    """Mark in ``keep`` the particles inside the usable DTM (cells ``edge .. n-2-edge``, valid).
+
+    Returns ``(removed, nonfinite)``: how many are not kept, and how many of those have a non-finite
+    position (a fault, never booked as outflow).
+    """
+    ci = np.floor((pos[:, 0] - x0) / dx)
+    cj = np.floor((pos[:, 1] - y0) / dy)
+    fin = np.isfinite(ci) & np.isfinite(cj)
+    ok = fin & (ci >= edge) & (ci <= nx - 2 - edge) & (cj >= edge) & (cj <= ny - 2 - edge)
+    k = ok.copy()
+    k[ok] = valid_cell[cj[ok].astype(np.int64), ci[ok].astype(np.int64)]
+    keep[:] = k
+    return int((~k).sum()), int((~fin).sum())
+
+
+if numba is not None:
+    @numba.njit(cache=True, nogil=True)
+    def _column_stats(pos, vel, mass, height, g):
+        out = np.zeros(11)
+        out[7] = np.inf
+        out[8] = -np.inf
+        out[9] = np.inf
+        out[10] = -np.inf
+        for p in range(pos.shape[0]):
+            x = pos[p, 0]
+            y = pos[p, 1]
+            vx = vel[p, 0]
+            vy = vel[p, 1]
+            h = height[p]
+            if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(vx) and math.isfinite(vy)
+                    and math.isfinite(h)):
+                out[4] += 1.0
+                continue
+            m = mass[p]
+            s2 = vx * vx + vy * vy
+            s = math.sqrt(s2)
+            out[0] += m
+            out[1] += 0.5 * m * s2
+            out[2] += m * x
+            out[3] += m * y
+            if s > out[5]:
+                out[5] = s
+            c = s + math.sqrt(g * max(h, 0.0))
+            if c > out[6]:
+                out[6] = c
+            out[7] = min(out[7], x)
+            out[8] = max(out[8], x)
+            out[9] = min(out[9], y)
+            out[10] = max(out[10], y)
+        return out
+
+    @numba.njit(cache=True, nogil=True)
+    def _outside(pos, x0, y0, dx, dy, nx, ny, edge, valid_cell, keep):
+        gone = 0
+        bad = 0
+        for p in range(pos.shape[0]):
+            fx = (pos[p, 0] - x0) / dx
+            fy = (pos[p, 1] - y0) / dy
+            ok = False
+            if not (math.isfinite(fx) and math.isfinite(fy)):
+                bad += 1
+            else:
+                ci = math.floor(fx)
+                cj = math.floor(fy)
+                if ci >= edge and ci <= nx - 2 - edge and cj >= edge and cj <= ny - 2 - edge:
+                    ok = valid_cell[int(cj), int(ci)]
+            keep[p] = ok
+            if not ok:
+                gone += 1
+        return gone, bad
+
+
+def column_stats(pos, vel, mass, height, g):
+    """Compiled :func:`column_stats_reference`."""
+    if numba is None:
+        return column_stats_reference(pos, vel, mass, height, g)
+    return _column_stats(pos, vel, mass, height, float(g))
+
+
+def outside(pos, x0, y0, dx, dy, nx, ny, edge, valid_cell, keep):
+    """Compiled :func:`outside_reference`."""
+    if numba is None:
+        return outside_reference(pos, x0, y0, dx, dy, nx, ny, edge, valid_cell, keep)
+    return _outside(pos, float(x0), float(y0), float(dx), float(dy), int(nx), int(ny), int(edge),
+                    valid_cell, keep)
