@@ -19,6 +19,18 @@ in each: imports, an untimed warm-up run (loads the numba cache, GDAL, HDF5), th
 target (4·10^6 particles in ≤ 0.5 s). Peak RSS (``getrusage``) is compared with the output arrays'
 ``nbytes``. A second, "warm" run in the same process (memory already mapped once) is reported apart.
 
+Memory regimes. On a KVM guest with free-page reporting (virtio-balloon) memory that has been free for
+about 2 s is handed back to the host, and touching it again costs a host-side fault per page, several
+times the guest's own page fault. Each configuration therefore runs in one of two regimes:
+
+- ``vm_cold``: the driver waits ``--settle`` seconds before starting each worker (the state of an
+  idle VM: every allocation is host-cold);
+- ``primed``: the worker touches and frees a buffer of about 2.5 x the output before the timed run
+  (untimed), so the guest's page faults are counted but not the host's (close to bare metal).
+
+and with numpy's transparent-huge-page advice as shipped (``default``) or off
+(``no_thp``: ``NUMPY_MADVISE_HUGEPAGE=0``; bit-identical results, different page-fault cost).
+
 Usage::
 
     .venv/bin/python benchmarks/bench_particles.py            # full: N = 1e4 ... 1.6e7, 3 reps
@@ -52,9 +64,17 @@ PAPER = {"n": 4_000_000, "seconds": 25.0, "machine": "Intel Core i7-1255U, 1.70 
 TARGET = {"n": 4_000_000, "seconds": 0.5}
 SINGLE_THREAD_ENV = {"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
                      "MKL_NUM_THREADS": "1", "GDAL_NUM_THREADS": "1"}
-#: variants of the environment each N is run under: the package as shipped, and numpy's transparent
-#: huge pages switched off (``NUMPY_MADVISE_HUGEPAGE=0``), which changes first-touch cost, not results
+#: environments: the package as shipped, and numpy's transparent huge pages switched off
+#: (``NUMPY_MADVISE_HUGEPAGE=0``), which changes the first-touch cost, not the results
 VARIANTS = {"default": {}, "no_thp": {"NUMPY_MADVISE_HUGEPAGE": "0"}}
+REGIMES = ("vm_cold", "primed")
+CONFIGS = ["default/vm_cold", "default/primed", "no_thp/vm_cold", "no_thp/primed"]
+CONFIG_TITLES = {
+    "default/vm_cold": "As shipped, VM-cold memory (idle VM: every page is a host fault)",
+    "default/primed": "As shipped, primed memory (guest page faults counted, host faults not)",
+    "no_thp/vm_cold": "NUMPY_MADVISE_HUGEPAGE=0, VM-cold memory",
+    "no_thp/primed": "NUMPY_MADVISE_HUGEPAGE=0, primed memory",
+}
 
 
 def case_dict(n: int) -> dict:
@@ -120,7 +140,7 @@ def _run_once(n: int, shm_dir: Path, disk_dir: Path, tag: str) -> dict:
             "errors": {k: float(v) for k, v in report["errors"].items()}, "_parts": parts}
 
 
-def worker(n: int, shm_dir: Path, disk_dir: Path, cpu: int | None, warm_pass: bool) -> dict:
+def worker(n: int, shm_dir: Path, disk_dir: Path, cpu: int | None, warm_pass: bool, prime: bool) -> dict:
     if cpu is not None:
         os.sched_setaffinity(0, {cpu})
     t0 = time.perf_counter()
@@ -135,6 +155,13 @@ def worker(n: int, shm_dir: Path, disk_dir: Path, cpu: int | None, warm_pass: bo
     t_warm = time.perf_counter() - t0
     import gc
     gc.collect()
+    t_prime = 0.0
+    if prime:  # fault in (guest and host) and free more memory than the run needs; not timed
+        t0 = time.perf_counter()
+        buf = numpy.empty(int(2.5 * 100 * n + 64e6) // 8)
+        buf.fill(1.0)
+        del buf
+        t_prime = time.perf_counter() - t0
     try:  # reset the RSS high-water mark (VmHWM, and so getrusage's ru_maxrss) to the current RSS
         with open("/proc/self/clear_refs", "w") as fh:
             fh.write("5")
@@ -146,6 +173,7 @@ def worker(n: int, shm_dir: Path, disk_dir: Path, cpu: int | None, warm_pass: bo
     peak = _maxrss_bytes()
     del res["_parts"]
     res.update(peak_rss=peak, base_rss=rss0, hwm_reset=hwm_reset, import_s=t_import, warmup_s=t_warm,
+               prime_s=t_prime,
                peak_over_output=peak / res["nbytes"], extra_over_output=(peak - rss0) / res["nbytes"],
                numba_threads=int(numba.config.NUMBA_NUM_THREADS), affinity=sorted(os.sched_getaffinity(0)))
     if warm_pass:
@@ -196,26 +224,34 @@ def machine_info() -> dict:
 
 
 _PROBE = r"""
-import numpy as np, time
-t = time.perf_counter(); a = np.empty(32_000_000); a[:] = 1.0; t1 = time.perf_counter(); a[:] = 2.0
+import sys, time, numpy as np
+if sys.argv[1] == "primed":
+    b = np.empty(64_000_000); b.fill(1.0); del b
+t = time.perf_counter(); a = np.empty(32_000_000); a.fill(1.0); t1 = time.perf_counter(); a.fill(2.0)
 print(t1 - t, time.perf_counter() - t1)
 """
 
 
-def touch_probe(env_extra: dict, reps: int = 3) -> dict:
-    """First touch of 256 MB in a fresh process (page faults), against a second pass over it."""
+def touch_probe(config: str, settle: float, reps: int = 3) -> dict:
+    """First touch of 256 MB (``np.empty`` + fill) in a fresh process, and a second pass over it."""
+    variant, regime = config.split("/")
     first, second = [], []
     for _ in range(reps):
-        env = {**os.environ, **SINGLE_THREAD_ENV, **env_extra}
-        out = subprocess.run([sys.executable, "-c", _PROBE], env=env, capture_output=True, text=True, check=True)
+        if regime == "vm_cold":
+            time.sleep(settle)
+        env = {**os.environ, **SINGLE_THREAD_ENV, **VARIANTS[variant]}
+        out = subprocess.run([sys.executable, "-c", _PROBE, regime], env=env, capture_output=True, text=True,
+                             check=True)
         a, b = map(float, out.stdout.split())
         first.append(a)
         second.append(b)
     return {"bytes": 256_000_000, "first_touch_s": first, "second_pass_s": second,
-            "first_touch_GBps_median": 0.256 / statistics.median(first)}
+            "first_touch_GBps_median": 0.256 / statistics.median(first),
+            "second_pass_GBps_median": 0.256 / statistics.median(second)}
 
 
-def run_worker(n, variant, args) -> dict:
+def run_worker(n, config, args) -> dict:
+    variant, regime = config.split("/")
     env = {**os.environ, **SINGLE_THREAD_ENV, **VARIANTS[variant]}
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", str(n), "--shm", str(args.shm),
@@ -224,10 +260,17 @@ def run_worker(n, variant, args) -> dict:
         cmd += ["--cpu", str(args.cpu)]
     if not args.no_warm_pass:
         cmd += ["--warm-pass"]
+    if regime == "primed":
+        cmd += ["--prime"]
+    else:
+        time.sleep(args.settle)  # let the memory freed by the previous worker go back to the host
+    load = os.getloadavg()[0]
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=str(ROOT))
     if out.returncode != 0:
-        raise RuntimeError(f"worker N={n} ({variant}) failed:\n{out.stderr[-4000:]}")
-    return json.loads(out.stdout.strip().splitlines()[-1])
+        raise RuntimeError(f"worker N={n} ({config}) failed:\n{out.stderr[-4000:]}")
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    res["loadavg_1min_before"] = load  # > ~0.5 on an otherwise idle machine: something else was running
+    return res
 
 
 KEYS = STAGES + ["write_shm", "write_disk", "generate", "total_shm", "total_disk", "setup", "cpu_all",
@@ -246,6 +289,8 @@ def summarise(runs: list[dict]) -> dict:
     if all("warm" in r for r in runs):
         med["warm"] = {k: statistics.median(r["warm"][k] for r in runs) for k in runs[0]["warm"]}
     med["errors"] = runs[0]["errors"]
+    med["max_loadavg_before"] = max(r.get("loadavg_1min_before", 0.0) for r in runs)
+    med["cpu_over_wall"] = statistics.median(r["cpu_all"] / r["wall_all"] for r in runs)
     return med
 
 
@@ -258,60 +303,82 @@ def scaling_slope(rows, key="total_shm", nmin=100_000):
     return float(np.polyfit(x, y, 1)[0])
 
 
+STAGE_STYLE = {"sampling": ("tab:blue", "sampling + point-in-polygon (+ fused bilinear)"),
+               "state": ("tab:orange", "state (volume, mass, stress, ids, velocity)"),
+               "checks": ("tab:green", "checks"),
+               "write_shm": ("tab:purple", "HDF5 write, /dev/shm"),
+               "write_disk": ("tab:brown", "HDF5 write, disk (page cache)")}
+CONFIG_STYLE = {"default/vm_cold": ("k", "s-"), "default/primed": ("k", "o--"),
+                "no_thp/vm_cold": ("tab:red", "s-"), "no_thp/primed": ("tab:red", "o--")}
+
+
 def figure(result: dict, path: Path):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, (ax, axm) = plt.subplots(1, 2, figsize=(12.5, 5.2), gridspec_kw={"width_ratios": [1.6, 1]})
-    rows = result["variants"]["default"]["summary"]
+    cfgs = result["configs"]
+    fig, axes = plt.subplots(1, 3, figsize=(17, 5.4), gridspec_kw={"width_ratios": [1.3, 1.3, 1]})
+    ax, axt, axm = axes
+    # (1) stages, as shipped: VM-cold solid, primed dashed
+    for cfg, ls in (("default/vm_cold", "-"), ("default/primed", "--")):
+        if cfg not in cfgs:
+            continue
+        rows = cfgs[cfg]["summary"]
+        n = [r["count"] for r in rows]
+        for k, (c, lab) in STAGE_STYLE.items():
+            ax.plot(n, [max(r[k], 1e-5) for r in rows], ls, marker="o", color=c, ms=3.5, lw=1.2,
+                    label=lab if ls == "-" or "default/vm_cold" not in cfgs else None)
+        ax.plot(n, [r["total_shm"] for r in rows], ls, marker="s", color="k", lw=2.0, ms=5,
+                label="total (write to /dev/shm)" if ls == "-" or "default/vm_cold" not in cfgs else None)
+    ax.plot([], [], "k-", lw=1, label="solid: VM-cold memory")
+    ax.plot([], [], "k--", lw=1, label="dashed: primed memory")
+    ax.set_title("Stages (as shipped), median of %d fresh processes" % result["reps"], fontsize=10)
+    # (2) totals of every configuration, paper and target
+    for cfg, block in cfgs.items():
+        rows = block["summary"]
+        c, st = CONFIG_STYLE.get(cfg, ("0.5", "o-"))
+        axt.plot([r["count"] for r in rows], [r["total_shm"] for r in rows], st, color=c, lw=1.6, ms=4,
+                 label=f"{cfg}: total, /dev/shm")
+        axt.fill_between([r["count"] for r in rows], [r["min_total_shm"] for r in rows],
+                         [r["max_total_shm"] for r in rows], color=c, alpha=0.08)
+    ref_rows = next(iter(cfgs.values()))["summary"]
+    n_all = [r["count"] for r in ref_rows]
+    ref = next((r for r in ref_rows if r["count"] >= 4_000_000), ref_rows[-1])
+    xs = [min(n_all), max(n_all)]
+    axt.plot(xs, [ref["total_shm"] * x / ref["count"] for x in xs], color="0.7", lw=0.8, zorder=0, label="∝ N")
+    for a in (ax, axt):
+        a.plot([PAPER["n"]], [PAPER["seconds"]], "*", color="crimson", ms=15, zorder=5,
+               label="paper Fig. 8: ≤ 25 s at 4·10⁶ (i7-1255U)")
+        a.plot([TARGET["n"]], [TARGET["seconds"]], "D", mfc="none", mec="crimson", ms=9, mew=1.5, zorder=5,
+               label="target: 0.5 s at 4·10⁶")
+        a.set_xscale("log")
+        a.set_yscale("log")
+        a.set_xlabel("number of particles N")
+        a.set_ylabel("wall time [s], one core")
+        a.grid(True, which="both", alpha=0.25)
+        a.legend(fontsize=6.8, loc="upper left")
+    axt.set_title("Total (sampling … HDF5 write to RAM); band: min–max", fontsize=10)
+    # (3) memory, as shipped
+    rows = cfgs.get("default/vm_cold", next(iter(cfgs.values())))["summary"]
     n = [r["count"] for r in rows]
-    styles = {"sampling": ("tab:blue", "sampling + point-in-polygon (+ fused bilinear)"),
-              "state": ("tab:orange", "state (volume, mass, stress, ids, velocity)"),
-              "checks": ("tab:green", "checks"), "write_shm": ("tab:purple", "HDF5 write, /dev/shm"),
-              "write_disk": ("tab:brown", "HDF5 write, disk (page cache)")}
-    for k, (c, lab) in styles.items():
-        ax.plot(n, [max(r[k], 1e-5) for r in rows], "o-", color=c, ms=4, lw=1.2, label=lab)
-    ax.plot(n, [r["total_shm"] for r in rows], "s-", color="k", lw=2.2, ms=6, label="total (write to /dev/shm)")
-    ax.plot(n, [r["total_disk"] for r in rows], "s--", color="0.45", lw=1.6, ms=5, label="total (write to disk)")
-    if "no_thp" in result["variants"]:
-        r2 = result["variants"]["no_thp"]["summary"]
-        ax.plot([r["count"] for r in r2], [r["total_shm"] for r in r2], "^:", color="tab:red", lw=1.6,
-                label="total, /dev/shm, NUMPY_MADVISE_HUGEPAGE=0")
-    if any("warm" in r for r in rows):
-        ax.plot(n, [r["warm"]["total_shm"] for r in rows], "x:", color="k", lw=1.0,
-                label="total, /dev/shm, 2nd run in the same process")
-    # linear guide through the 4e6 (or largest) total
-    ref = next((r for r in rows if r["count"] >= 4_000_000), rows[-1])
-    xs = [min(n), max(n)]
-    ax.plot(xs, [ref["total_shm"] * x / ref["count"] for x in xs], color="0.7", lw=0.8, zorder=0,
-            label="∝ N (linear)")
-    ax.plot([PAPER["n"]], [PAPER["seconds"]], "*", color="crimson", ms=16, zorder=5,
-            label=f"paper Fig. 8: ≤ 25 s at 4·10⁶ (i7-1255U)")
-    ax.plot([TARGET["n"]], [TARGET["seconds"]], "D", mfc="none", mec="crimson", ms=10, mew=1.5, zorder=5,
-            label="target: 0.5 s at 4·10⁶")
-    ax.set_xscale("log")
-    ax.set_yscale("log")
-    ax.set_xlabel("number of particles N")
-    ax.set_ylabel("wall time [s], one core, median of %d fresh processes" % result["reps"])
-    ax.set_title("Algorithm 1 (Section 4.1 case): time per stage against N")
-    ax.grid(True, which="both", alpha=0.25)
-    ax.legend(fontsize=7.2, loc="upper left")
     mb = 1e-6
     axm.plot(n, [r["nbytes"] * mb for r in rows], "o-", label="output arrays (nbytes)")
     axm.plot(n, [r["peak_rss"] * mb for r in rows], "s-", label="peak RSS (getrusage)")
-    axm.plot(n, [(r["peak_rss"] - r["base_rss"]) * mb for r in rows], "^--", label="peak RSS − RSS before the run")
+    axm.plot(n, [max(r["peak_rss"] - r["base_rss"], 1) * mb for r in rows], "^--",
+             label="peak RSS − RSS before the run")
     axm.plot(n, [3 * r["nbytes"] * mb for r in rows], color="0.6", lw=0.8, label="3 × output")
     axm.set_xscale("log")
     axm.set_yscale("log")
     axm.set_xlabel("number of particles N")
     axm.set_ylabel("memory [MB]")
-    axm.set_title("peak memory")
+    axm.set_title("Peak memory", fontsize=10)
     axm.grid(True, which="both", alpha=0.25)
     axm.legend(fontsize=7.5)
-    fig.suptitle(f"{result['machine']['cpu_model']}, {result['machine']['logical_cpus']} vCPU, "
-                 f"{result['machine']['date'][:10]}", fontsize=8)
+    m = result["machine"]
+    fig.suptitle(f"Algorithm 1, Section 4.1 case — {m['cpu_model']} ({m['logical_cpus']} vCPU, KVM), one core, "
+                 f"{m['date'][:10]}", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=130)
+    fig.savefig(path, dpi=120)
     plt.close(fig)
 
 
@@ -321,26 +388,40 @@ def _fmt_s(v):
 
 def markdown(result: dict, command: str) -> str:
     m = result["machine"]
+    cfgs = result["configs"]
     lines = ["## Algorithm 1 (particles)", "",
              "Figure 8 of the paper reproduced: Section 4.1 case (Ψ = the whole 100 × 100 m image, thickness "
              "h = 1 + 2 exp(−((x−50)² + (y−50)²)/150) as a 100 × 100 nodal image, bilinearly interpolated "
-             "at the particles), lattice sampling, one core (`NUMBA_NUM_THREADS=1`, `OMP_NUM_THREADS=1`, "
-             f"pinned to CPU {result['cpu']}). Each N: {result['reps']} fresh processes, each after an "
-             "untimed warm-up run; medians. Times in seconds.", "",
-             f"- machine: {m['cpu_model']}, {m['logical_cpus']} logical CPUs, "
+             "at the particles), lattice sampling, HDF5 output, one core (`NUMBA_NUM_THREADS=1`, "
+             f"`OMP_NUM_THREADS=1`, pinned to CPU {result['cpu']}). Each N: {result['reps']} fresh processes, "
+             "each after an untimed warm-up run; medians. Times in seconds.", "",
+             f"- machine: {m['cpu_model']} (model name in /proc/cpuinfo), {m['logical_cpus']} logical CPUs, "
              f"{(m['mem_total_bytes'] or 0) / 2**30:.0f} GiB, KVM guest: {m['hypervisor']}; Linux {m['kernel']}; "
              f"transparent huge pages `{m['transparent_hugepage']}`",
              f"- software: Python {m['python']}, numpy {m['numpy']}, numba {m['numba']}, h5py {m['h5py']} "
              f"(HDF5 {m['hdf5']})",
              f"- date: {m['date']}",
-             f"- reproduce: `{command}`", ""]
-    for variant, block in result["variants"].items():
-        rows = block["summary"]
-        title = {"default": "As shipped (numpy's default `madvise` huge pages)",
-                 "no_thp": "With `NUMPY_MADVISE_HUGEPAGE=0` (same results, cheaper first touch on this VM)"}[variant]
-        lines += [f"### {title}", "",
+             f"- reproduce: `{command}` ({result['elapsed_s'] / 60:.0f} min)", ""]
+    # summary table: total (shm) per configuration
+    names = list(cfgs)
+    lines += ["### Summary: total time, /dev/shm write (median; min–max of the processes)", "",
+              "| N | particles | " + " | ".join(f"`{c}`" for c in names) + " |",
+              "|---:|---:|" + "---:|" * len(names)]
+    for i, r0 in enumerate(cfgs[names[0]]["summary"]):
+        cells = []
+        for c in names:
+            r = cfgs[c]["summary"][i]
+            cells.append(f"**{_fmt_s(r['total_shm'])}** ({_fmt_s(r['min_total_shm'])}–{_fmt_s(r['max_total_shm'])})")
+        lines.append(f"| {r0['n']:.1e} | {r0['count']:,} | " + " | ".join(cells) + " |")
+    f2 = lambda v: "–" if v is None else f"{v:.2f}"  # noqa: E731
+    lines += ["", "Scaling (log-log slope of total against N): " + "; ".join(
+        f"`{c}` {f2(cfgs[c]['slope_total_shm'])} (N ≥ 10⁵), {f2(cfgs[c]['slope_total_shm_1e6'])} (N ≥ 10⁶)"
+        for c in names) + ".", ""]
+    for c in names:
+        rows = cfgs[c]["summary"]
+        lines += [f"### {CONFIG_TITLES.get(c, c)} — `{c}`", "",
                   "| N | particles | sampling | interp. | state | checks | **generate** | write /dev/shm | "
-                  "write disk | **total (shm)** | total (disk) | ns / particle (shm) | 2nd run total (shm) | "
+                  "write disk | **total (shm)** | total (disk) | ns / particle (shm) | 2nd run in process, total (shm) | "
                   "output MB | peak RSS MB | (peak − base) / output |",
                   "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
         for r in rows:
@@ -351,30 +432,39 @@ def markdown(result: dict, command: str) -> str:
                 f"{_fmt_s(r['write_shm'])} | {_fmt_s(r['write_disk'])} | **{_fmt_s(r['total_shm'])}** | "
                 f"{_fmt_s(r['total_disk'])} | {r['ns_per_particle_shm']:.0f} | {warm} | {r['nbytes'] / 1e6:.0f} | "
                 f"{r['peak_rss'] / 1e6:.0f} | {r['extra_over_output']:.2f} |")
-        sl = block.get("slope_total_shm")
-        lines += ["", f"Log-log slope of total (shm) against N for N ≥ 10⁵: **{sl:.3f}** (1 = linear)."
-                  if sl is not None else "", ""]
         at = next((r for r in rows if r["count"] == TARGET["n"]), None)
         if at is not None:
             ok = "meets" if at["total_shm"] <= TARGET["seconds"] else "misses"
-            lines += [f"At N = 4·10⁶: total {at['total_shm']:.3f} s (range {at['min_total_shm']:.3f}–"
-                      f"{at['max_total_shm']:.3f} s over the {result['reps']} processes), which {ok} the 0.5 s "
-                      f"target; the paper reports < 25 s on an i7-1255U. Generation alone "
-                      f"{at['generate']:.3f} s; a second run in the same process "
-                      f"{at['warm']['total_shm']:.3f} s." if "warm" in at else "", ""]
+            lines += ["", f"At N = 4·10⁶: total {at['total_shm']:.3f} s (range {at['min_total_shm']:.3f}–"
+                      f"{at['max_total_shm']:.3f} s), which {ok} the 0.5 s target (paper: < 25 s on an "
+                      f"i7-1255U). Generation alone {at['generate']:.3f} s"
+                      + (f"; a second run in the same process {at['warm']['total_shm']:.3f} s." if "warm" in at
+                         else ".")]
+        lines.append("")
     pr = result.get("touch_probe", {})
     if pr:
-        lines += ["First-touch probe (256 MB `np.empty` + fill, fresh process, median of 3): " + ", ".join(
-            f"{k}: {v['first_touch_GBps_median']:.2f} GB/s (second pass {0.256 / statistics.median(v['second_pass_s']):.1f} GB/s)"
+        lines += ["First-touch probe, 256 MB `np.empty` + fill in a fresh process (median of 3): " + "; ".join(
+            f"`{k}` {v['first_touch_GBps_median']:.2f} GB/s (second pass {v['second_pass_GBps_median']:.1f} GB/s)"
             for k, v in pr.items()) + ".", ""]
     lines += ["Notes:", "",
+              "- *VM-cold*: the driver waits "
+              f"{result['settle_s']:g} s before each process, so the guest's free memory has been reported back "
+              "to the host (virtio-balloon free-page reporting, ≈ 2 s delay) and every first touch is a host "
+              "fault, as on an idle VM. *Primed*: the process first touches and frees ≈ 2.5 × the output "
+              "(untimed), so the guest's own page faults are counted but not the host's; this is the closer "
+              "stand-in for the paper's bare-metal laptop.",
+              "- `no_thp` = `NUMPY_MADVISE_HUGEPAGE=0`: numpy does not `madvise` its large arrays for transparent "
+              "huge pages. Results are bit-identical; only the page-fault path changes.",
               "- *sampling* includes the point-in-polygon step (rasterising Ψ and ∂Ψ on the lattice, exact "
               "cut cells) and, because the thickness is a nodal image, the bilinear interpolation, which the "
-              "lattice kernel does in the same pass; the *interpolation* stage is then empty.",
+              "lattice kernel does in the same pass; the *interpolation* stage is then empty. At N = 10⁵ and "
+              "4·10⁵ the lattice count misses n by more than 0.2 % and is re-spaced once (two lattice passes, "
+              "cut cells on the outer row and column), which is why sampling is flat from 10⁵ to 10⁶.",
               "- *state* allocates and first-touches most output arrays (volume, mass, stress, ids, material, "
-              "velocity); on this VM most of its time is page faults, not arithmetic (compare the 2nd-run column).",
+              "velocity); most of its time is page faults, not arithmetic (compare the 2nd-run column).",
               "- *write disk* goes to the page cache (no fsync), so it measures the kernel's buffered-write path "
-              "and is noisy; *write /dev/shm* is the same HDF5 write into RAM.",
+              "and is noisy; *write /dev/shm* is the same HDF5 write into RAM (tmpfs pages are subject to the "
+              "same host faults).",
               "- *peak RSS* is `getrusage` `ru_maxrss` over the timed run (the high-water mark is reset through "
               "`/proc/self/clear_refs` after the warm-up); it includes the interpreter and libraries (*base*, the "
               "RSS before the timed run, ≈ 240 MB), so (peak − base) / output is the factor to compare with the "
@@ -407,17 +497,20 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="N up to 4e5 only (writes particles_quick.* files)")
     ap.add_argument("--ns", type=lambda s: [int(float(v)) for v in s.split(",")], help="comma-separated N list")
     ap.add_argument("--reps", type=int, default=3, help="fresh processes per N (median reported)")
-    ap.add_argument("--variants", default="default,no_thp", help="comma-separated: " + ", ".join(VARIANTS))
+    ap.add_argument("--configs", default=",".join(CONFIGS),
+                    help="comma-separated VARIANT/REGIME pairs (default: %(default)s)")
+    ap.add_argument("--settle", type=float, default=6.0, help="seconds to wait before a VM-cold worker")
     ap.add_argument("--disk", type=Path, default=HERE / "out", help="disk folder for the HDF5 write")
     ap.add_argument("--shm", type=Path, default=Path("/dev/shm"), help="RAM folder for the HDF5 write")
     ap.add_argument("--cpu", type=int, default=None, help="pin the workers to this CPU (default: the last one)")
     ap.add_argument("--no-warm-pass", action="store_true", help="skip the second run in the same process")
     ap.add_argument("--worker", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--warm-pass", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--prime", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
 
     if args.worker is not None:
-        res = worker(args.worker, args.shm, args.disk, args.cpu, args.warm_pass)
+        res = worker(args.worker, args.shm, args.disk, args.cpu, args.warm_pass, args.prime)
         print(json.dumps(res))
         return 0
 
@@ -427,29 +520,30 @@ def main(argv=None):
         args.cpu = sorted(os.sched_getaffinity(0))[-1]
     args.disk.mkdir(parents=True, exist_ok=True)
     ns = args.ns or (NS_QUICK if args.quick else NS_FULL)
-    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
-    for v in variants:
-        if v not in VARIANTS:
-            ap.error(f"unknown variant {v!r}; choose from {', '.join(VARIANTS)}")
+    configs = [c.strip() for c in args.configs.split(",") if c.strip()]
+    for c in configs:
+        v, _, r = c.partition("/")
+        if v not in VARIANTS or r not in REGIMES:
+            ap.error(f"unknown configuration {c!r}: VARIANT/REGIME with VARIANT in {', '.join(VARIANTS)} "
+                     f"and REGIME in {', '.join(REGIMES)}")
     suffix = "_quick" if args.quick else ""
     RESULTS.mkdir(parents=True, exist_ok=True)
-    command = ".venv/bin/python benchmarks/bench_particles.py" + (" --quick" if args.quick else "")
-    if argv is None and len(sys.argv) > 1 and not args.quick:
-        command = ".venv/bin/python benchmarks/bench_particles.py " + " ".join(sys.argv[1:])
-    result = {"case": case_dict(0) | {"particles": {"n": "N"}}, "reps": args.reps, "cpu": args.cpu,
-              "disk_dir": str(args.disk), "shm_dir": str(args.shm), "command": command,
+    extra = [a for a in (sys.argv[1:] if argv is None else argv)]
+    command = " ".join([".venv/bin/python benchmarks/bench_particles.py"] + extra)
+    t_start = time.perf_counter()
+    result = {"case": {**case_dict(0), "particles": {"n": "N"}}, "reps": args.reps, "cpu": args.cpu,
+              "settle_s": args.settle, "disk_dir": str(args.disk), "shm_dir": str(args.shm), "command": command,
               "machine": machine_info(), "paper": PAPER, "target": TARGET,
               "json_name": f"particles{suffix}.json", "fig_name": f"particles_fig8{suffix}.png",
-              "touch_probe": {v: touch_probe(VARIANTS[v]) for v in variants}, "variants": {}}
-    t_start = time.perf_counter()
-    for variant in variants:
+              "touch_probe": {c: touch_probe(c, args.settle) for c in configs}, "configs": {}}
+    for config in configs:
         runs_by_n, summary = {}, []
         for n in ns:
             runs = []
             for rep in range(args.reps):
-                r = run_worker(n, variant, args)
+                r = run_worker(n, config, args)
                 runs.append(r)
-                print(f"[{variant}] N={n:>9,} rep {rep + 1}/{args.reps}: count {r['count']:,}, "
+                print(f"[{config}] N={n:>10,} rep {rep + 1}/{args.reps}: count {r['count']:,}, "
                       f"sampling {r['sampling']:.3f}, state {r['state']:.3f}, checks {r['checks']:.3f}, "
                       f"write shm {r['write_shm']:.3f} / disk {r['write_disk']:.3f} -> total shm "
                       f"{r['total_shm']:.3f} s; peak RSS {r['peak_rss'] / 1e6:.0f} MB for "
@@ -458,9 +552,10 @@ def main(argv=None):
             s["n"] = n
             summary.append(s)
             runs_by_n[str(n)] = runs
-        result["variants"][variant] = {"env": VARIANTS[variant], "summary": summary, "runs": runs_by_n,
-                                       "slope_total_shm": scaling_slope(summary),
-                                       "slope_generate": scaling_slope(summary, "generate")}
+        result["configs"][config] = {"env": VARIANTS[config.split("/")[0]], "summary": summary, "runs": runs_by_n,
+                                     "slope_total_shm": scaling_slope(summary),
+                                     "slope_total_shm_1e6": scaling_slope(summary, nmin=1_000_000),
+                                     "slope_generate": scaling_slope(summary, "generate")}
     result["elapsed_s"] = time.perf_counter() - t_start
     (RESULTS / result["json_name"]).write_text(json.dumps(result, indent=1))
     figure(result, RESULTS / result["fig_name"])

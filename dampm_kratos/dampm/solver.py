@@ -4,7 +4,7 @@ A step (see docs/physics.md):
 
 1. global reductions: particle extent and CFL speed ``max(|v| + sqrt(g h))`` → time step and active box;
 2. strip boundaries from the global particle histogram (rebalancing) and **migrate** particles;
-3. **P2G** of mass, momentum, volume and internal force on the local box; **halo sum**;
+3. **P2G** of mass, momentum, volume, area and internal force on the local box; **halo sum**;
 4. nodal update (gravity along the terrain, surface constraint, implicit basal resistance);
    **ghost fill**;
 5. **G2P**: velocity (PIC/FLIP), position, area, thickness, stress;
@@ -234,18 +234,19 @@ class Solver:
         self.box = box = self.local_box(act)
         j0, i0, ny, nx = box
         gx0, gy0 = t.x0 + i0 * t.dx, t.y0 + j0 * t.dy
-        G = np.zeros((6, ny, nx))
-        gm, gpx, gpy, gfx, gfy, gvol = G
+        G = np.zeros((7, ny, nx))
+        gm, gpx, gpy, gfx, gfy, gvol, garea = G
         p = self.p
         pos, vel = p["position"], p["velocity"]
         mpm.p2g(pos, vel, p["mass"], p["volume"], p["area"], p["stress"], gx0=gx0, gy0=gy0, dx=t.dx, dy=t.dy,
-                order=ph.order, grid_mass=gm, grid_px=gpx, grid_py=gpy, grid_fx=gfx, grid_fy=gfy, grid_vol=gvol)
+                order=ph.order, grid_mass=gm, grid_px=gpx, grid_py=gpy, grid_fx=gfx, grid_fy=gfy, grid_vol=gvol,
+                grid_area=garea)
         self.dec.halo_sum(G, box)
         V = np.empty((4, ny, nx))
         mpm.grid_update(gm, gpx, gpy, gfx, gfy, gvol, tf.dzdx, tf.dzdy, tf.hxx, tf.hxy, tf.hyy, j0=j0, i0=i0,
                         dt=dt, g=ph.g, dx=t.dx, dy=t.dy, rho=ph.rho, model=ph.model, mu=ph.mu, xi=ph.xi,
                         tau_y=ph.tau_y, eta=ph.eta, n_hb=ph.n_hb, curvature=ph.curvature,
-                        out_vx=V[0], out_vy=V[1], out_dvx=V[2], out_dvy=V[3])
+                        out_vx=V[0], out_vy=V[1], out_dvx=V[2], out_dvy=V[3], grid_area=garea)
         self.dec.ghost_fill(V, box)
         mpm.g2p(pos, vel, p["volume"], p["area"], p["height"], p["stress"], tf.dzdx, tf.dzdy, V[0], V[1], V[2],
                 V[3], gx0=gx0, gy0=gy0, dx=t.dx, dy=t.dy, j0=j0, i0=i0, order=ph.order, dt=dt, flip=ph.flip,

@@ -12,7 +12,9 @@ B-spline (3 x 3 nodes, C¹ across cells, which removes cell-crossing noise).
 
 Physics (docs/physics.md): a particle is a column of constant mass ``m``, volume ``V``, horizontal area
 ``A`` and vertical thickness ``h = V / A``; its depth-integrated stress is isotropic, ``σ = −P I`` with
-``P = ½ K ρ g cos²θ h²``. P2G scatters ``m``, ``m v``, ``V`` and the internal force ``A P ∇w``.
+``P = ½ K ρ g cos²θ h²``. P2G scatters ``m``, ``m v``, ``V``, ``A`` and the internal force ``A P ∇w``.
+The basal rheology at a node uses the node's mean column thickness ``Σ w V / Σ w A`` (not ``Σ w V / (dx dy)``,
+which tapers to zero across the margin of the flow and would put a full cell's drag on a partly covered node).
 The nodal update adds gravity along the terrain, projects the force onto the surface constraint
 and applies the basal resistance implicitly (it never reverses the velocity). G2P blends PIC and FLIP,
 moves the particle with the mean of the old and new grid velocities (second order in time for a
@@ -48,8 +50,8 @@ def _weights_reference(f, order):
 
 
 def p2g_reference(pos, vel, mass, volume, area, stress, *, gx0, gy0, dx, dy, order,
-                  grid_mass, grid_px, grid_py, grid_fx, grid_fy, grid_vol):
-    """Particle-to-grid: scatter mass, momentum, volume and internal force (adds into the grid arrays).
+                  grid_mass, grid_px, grid_py, grid_fx, grid_fy, grid_vol, grid_area=None):
+    """Particle-to-grid: scatter mass, momentum, volume, area and internal force (adds into the grid arrays).
 
     Parameters
     ----------
@@ -61,7 +63,8 @@ def p2g_reference(pos, vel, mass, volume, area, stress, *, gx0, gy0, dx, dy, ord
         Local grid origin and spacing.
     order : {1, 2}
     grid_* : ndarray, shape (ny, nx)
-        Accumulators (not zeroed here).
+        Accumulators (not zeroed here); ``grid_area`` (``Σ w A``, the plan area the particles cover at a
+        node) is optional.
     """
     fx = (pos[:, 0] - gx0) / dx
     fy = (pos[:, 1] - gy0) / dy
@@ -78,6 +81,8 @@ def p2g_reference(pos, vel, mass, volume, area, stress, *, gx0, gy0, dx, dy, ord
             np.add.at(grid_px, (j, i), w * mass * vel[:, 0])
             np.add.at(grid_py, (j, i), w * mass * vel[:, 1])
             np.add.at(grid_vol, (j, i), w * volume)
+            if grid_area is not None:
+                np.add.at(grid_area, (j, i), w * area)
             # f_i = -sum_p A_p sigma_p . grad w
             np.add.at(grid_fx, (j, i), -area * (stress[:, 0] * gwx + stress[:, 2] * gwy))
             np.add.at(grid_fy, (j, i), -area * (stress[:, 2] * gwx + stress[:, 1] * gwy))
@@ -113,13 +118,16 @@ def _resist(V, dt, a0, model, xi, eta, n_hb, rho, hn, g):
 
 def grid_update_reference(grid_mass, grid_px, grid_py, grid_fx, grid_fy, grid_vol, dzdx, dzdy, hxx, hxy, hyy,
                           *, j0, i0, dt, g, dx, dy, rho, model, mu, xi, tau_y, eta, n_hb, curvature,
-                          out_vx, out_vy, out_dvx, out_dvy):
+                          out_vx, out_vy, out_dvx, out_dvy, grid_area=None):
     """Nodal update with gravity along the terrain, the surface constraint and basal resistance.
 
     Parameters
     ----------
     grid_* : ndarray, shape (ny, nx)
         Summed P2G results (mass, momentum, internal force, volume) of the local box.
+    grid_area : ndarray, shape (ny, nx), optional
+        Summed ``Σ w A``; the rheology's thickness at a node is ``grid_vol / grid_area`` (the mean column
+        thickness there). Without it, ``grid_vol / (dx dy)`` (thinner than the columns at the margins).
     dzdx, dzdy, hxx, hxy, hyy : ndarray, shape (NY, NX)
         Terrain gradient and Hessian on the global DTM grid; the box starts at node ``(j0, i0)``.
     dt, g, dx, dy, rho : float
@@ -130,6 +138,8 @@ def grid_update_reference(grid_mass, grid_px, grid_py, grid_fx, grid_fy, grid_vo
         Add the centrifugal term ``uᵀ H u`` to the basal normal stress.
     out_vx, out_vy : new nodal velocity; out_dvx, out_dvy : its change (for FLIP).
     """
+    if grid_area is None:
+        grid_area = np.full(grid_mass.shape, dx * dy)
     ny, nx = grid_mass.shape
     for j in range(ny):
         for i in range(nx):
@@ -156,7 +166,7 @@ def grid_update_reference(grid_mass, grid_px, grid_py, grid_fx, grid_fy, grid_vo
             uy = vy0 + dt * ay
             if model != FRICTIONLESS:
                 cos_t = math.sqrt(inv)
-                hn = grid_vol[j, i] / (dx * dy) * cos_t   # slope-normal thickness
+                hn = grid_vol[j, i] / grid_area[j, i] * cos_t if grid_area[j, i] > 0.0 else 0.0  # slope-normal
                 w = ux * sx + uy * sy
                 V = math.sqrt(ux * ux + uy * uy + w * w)
                 if V > 0.0:
@@ -263,7 +273,7 @@ if numba is not None:
 
     @numba.njit(cache=True, nogil=True, fastmath=True)
     def _p2g(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy, order,
-             grid_mass, grid_px, grid_py, grid_fx, grid_fy, grid_vol):
+             grid_mass, grid_px, grid_py, grid_fx, grid_fy, grid_vol, grid_area):
         idx = 1.0 / dx
         idy = 1.0 / dy
         nb = order + 1
@@ -299,11 +309,12 @@ if numba is not None:
                     grid_px[j, i] += w * mvx
                     grid_py[j, i] += w * mvy
                     grid_vol[j, i] += w * vol
+                    grid_area[j, i] += w * a
                     grid_fx[j, i] -= sxx * gwx + sxy * gwy
                     grid_fy[j, i] -= sxy * gwx + syy * gwy
 
     @numba.njit(cache=True, nogil=True, fastmath=True)
-    def _grid_update(grid_mass, grid_px, grid_py, grid_fx, grid_fy, grid_vol, dzdx, dzdy, hxx, hxy, hyy,
+    def _grid_update(grid_mass, grid_px, grid_py, grid_fx, grid_fy, grid_vol, grid_area, dzdx, dzdy, hxx, hxy, hyy,
                      j0, i0, dt, g, dx, dy, rho, model, mu, xi, tau_y, eta, n_hb, curvature,
                      out_vx, out_vy, out_dvx, out_dvy):
         ny, nx = grid_mass.shape
@@ -336,7 +347,8 @@ if numba is not None:
                 uy = vy0 + dt * ay
                 if model != FRICTIONLESS:
                     cos_t = math.sqrt(inv)
-                    hn = grid_vol[j, i] / (dx * dy) * cos_t
+                    ga = grid_area[j, i]
+                    hn = grid_vol[j, i] / ga * cos_t if ga > 0.0 else 0.0
                     w = ux * sx + uy * sy
                     V = math.sqrt(ux * ux + uy * uy + w * w)
                     if V > 0.0:
@@ -426,27 +438,33 @@ if numba is not None:
 
 
 def p2g(pos, vel, mass, volume, area, stress, *, gx0, gy0, dx, dy, order,
-        grid_mass, grid_px, grid_py, grid_fx, grid_fy, grid_vol):
+        grid_mass, grid_px, grid_py, grid_fx, grid_fy, grid_vol, grid_area=None):
     """Compiled :func:`p2g_reference`."""
     if numba is None:
         return p2g_reference(pos, vel, mass, volume, area, stress, gx0=gx0, gy0=gy0, dx=dx, dy=dy, order=order,
                              grid_mass=grid_mass, grid_px=grid_px, grid_py=grid_py, grid_fx=grid_fx,
-                             grid_fy=grid_fy, grid_vol=grid_vol)
+                             grid_fy=grid_fy, grid_vol=grid_vol, grid_area=grid_area)
+    if grid_area is None:
+        grid_area = np.zeros_like(grid_mass)
     _p2g(pos, vel, mass, volume, area, stress, float(gx0), float(gy0), float(dx), float(dy), int(order),
-         grid_mass, grid_px, grid_py, grid_fx, grid_fy, grid_vol)
+         grid_mass, grid_px, grid_py, grid_fx, grid_fy, grid_vol, grid_area)
 
 
 def grid_update(grid_mass, grid_px, grid_py, grid_fx, grid_fy, grid_vol, dzdx, dzdy, hxx, hxy, hyy,
                 *, j0, i0, dt, g, dx, dy, rho, model, mu, xi, tau_y, eta, n_hb, curvature,
-                out_vx, out_vy, out_dvx, out_dvy):
+                out_vx, out_vy, out_dvx, out_dvy, grid_area=None):
     """Compiled :func:`grid_update_reference`."""
-    f = _grid_update if numba is not None else (
-        lambda *a: grid_update_reference(*a[:11], **dict(zip(
-            ("j0", "i0", "dt", "g", "dx", "dy", "rho", "model", "mu", "xi", "tau_y", "eta", "n_hb", "curvature",
-             "out_vx", "out_vy", "out_dvx", "out_dvy"), a[11:]))))
-    f(grid_mass, grid_px, grid_py, grid_fx, grid_fy, grid_vol, dzdx, dzdy, hxx, hxy, hyy,
-      int(j0), int(i0), float(dt), float(g), float(dx), float(dy), float(rho), int(model), float(mu), float(xi),
-      float(tau_y), float(eta), float(n_hb), bool(curvature), out_vx, out_vy, out_dvx, out_dvy)
+    if grid_area is None:
+        grid_area = np.full(grid_mass.shape, float(dx) * float(dy))
+    if numba is None:
+        return grid_update_reference(
+            grid_mass, grid_px, grid_py, grid_fx, grid_fy, grid_vol, dzdx, dzdy, hxx, hxy, hyy, j0=j0, i0=i0,
+            dt=dt, g=g, dx=dx, dy=dy, rho=rho, model=model, mu=mu, xi=xi, tau_y=tau_y, eta=eta, n_hb=n_hb,
+            curvature=curvature, out_vx=out_vx, out_vy=out_vy, out_dvx=out_dvx, out_dvy=out_dvy,
+            grid_area=grid_area)
+    _grid_update(grid_mass, grid_px, grid_py, grid_fx, grid_fy, grid_vol, grid_area, dzdx, dzdy, hxx, hxy, hyy,
+                 int(j0), int(i0), float(dt), float(g), float(dx), float(dy), float(rho), int(model), float(mu),
+                 float(xi), float(tau_y), float(eta), float(n_hb), bool(curvature), out_vx, out_vy, out_dvx, out_dvy)
 
 
 def g2p(pos, vel, volume, area, height, stress, dzdx, dzdy, gvx, gvy, gdvx, gdvy,

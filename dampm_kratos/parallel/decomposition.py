@@ -242,7 +242,9 @@ class MPIDecomposition(Decomposition):
             return arrays
         order = np.argsort(owner, kind="stable")
         counts = np.bincount(owner, minlength=self.size)
-        if counts[self.rank] == len(owner) and self.allreduce(int(len(owner) - counts[self.rank]), "sum") == 0:
+        # every rank takes part in the reduction (a short-circuit here would deadlock)
+        leaving = self.allreduce(int(len(owner) - counts[self.rank]), "sum")
+        if leaving == 0:
             return arrays
         splits = np.cumsum(counts)[:-1]
         out = []
