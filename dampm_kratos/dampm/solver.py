@@ -234,7 +234,9 @@ class Solver:
         self.box = box = self.local_box(act)
         j0, i0, ny, nx = box
         gx0, gy0 = t.x0 + i0 * t.dx, t.y0 + j0 * t.dy
-        G = np.zeros((7, ny, nx))
+        # interleaved node layout (one cache line per node); the kernels get strided views
+        Gi = np.zeros((ny, nx, 7))
+        G = [Gi[..., k] for k in range(7)]
         gm, gpx, gpy, gfx, gfy, gvol, garea = G
         p = self.p
         pos, vel = p["position"], p["velocity"]
@@ -242,7 +244,8 @@ class Solver:
                 order=ph.order, grid_mass=gm, grid_px=gpx, grid_py=gpy, grid_fx=gfx, grid_fy=gfy, grid_vol=gvol,
                 grid_area=garea)
         self.dec.halo_sum(G, box)
-        V = np.empty((4, ny, nx))
+        Vi = np.empty((ny, nx, 4))
+        V = [Vi[..., k] for k in range(4)]
         mpm.grid_update(gm, gpx, gpy, gfx, gfy, gvol, tf.dzdx, tf.dzdy, tf.hxx, tf.hxy, tf.hyy, j0=j0, i0=i0,
                         dt=dt, g=ph.g, dx=t.dx, dy=t.dy, rho=ph.rho, model=ph.model, mu=ph.mu, xi=ph.xi,
                         tau_y=ph.tau_y, eta=ph.eta, n_hb=ph.n_hb, curvature=ph.curvature,

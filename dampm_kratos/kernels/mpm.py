@@ -271,12 +271,13 @@ if numba is not None:
         return (int(b), 0.5 * (1.5 - d) ** 2, 0.75 - (d - 1.0) ** 2, 0.5 * (d - 0.5) ** 2,
                 -(1.5 - d), -2.0 * (d - 1.0), d - 0.5)
 
+    # Two specialisations per kernel (2 x 2 and 3 x 3 stencils) so that the stencil loops have
+    # constant trip counts and are unrolled by the compiler.
     @numba.njit(cache=True, nogil=True, fastmath=True)
-    def _p2g(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy, order,
+    def _p2g_o1(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy,
              grid_mass, grid_px, grid_py, grid_fx, grid_fy, grid_vol, grid_area):
         idx = 1.0 / dx
         idy = 1.0 / dy
-        nb = order + 1
         wx = np.empty(3)
         wy = np.empty(3)
         dwx = np.empty(3)
@@ -284,12 +285,8 @@ if numba is not None:
         for p in range(pos.shape[0]):
             fx = (pos[p, 0] - gx0) * idx
             fy = (pos[p, 1] - gy0) * idy
-            if order == 1:
-                bi, wx[0], wx[1], wx[2], dwx[0], dwx[1], dwx[2] = _w1(fx)
-                bj, wy[0], wy[1], wy[2], dwy[0], dwy[1], dwy[2] = _w1(fy)
-            else:
-                bi, wx[0], wx[1], wx[2], dwx[0], dwx[1], dwx[2] = _w2(fx)
-                bj, wy[0], wy[1], wy[2], dwy[0], dwy[1], dwy[2] = _w2(fy)
+            bi, wx[0], wx[1], wx[2], dwx[0], dwx[1], dwx[2] = _w1(fx)
+            bj, wy[0], wy[1], wy[2], dwy[0], dwy[1], dwy[2] = _w1(fy)
             m = mass[p]
             mvx = m * vel[p, 0]
             mvy = m * vel[p, 1]
@@ -298,9 +295,46 @@ if numba is not None:
             sxx = a * stress[p, 0]
             syy = a * stress[p, 1]
             sxy = a * stress[p, 2]
-            for aa in range(nb):
+            for aa in range(2):
                 j = bj + aa
-                for bb in range(nb):
+                for bb in range(2):
+                    i = bi + bb
+                    w = wy[aa] * wx[bb]
+                    gwx = wy[aa] * dwx[bb] * idx
+                    gwy = dwy[aa] * wx[bb] * idy
+                    grid_mass[j, i] += w * m
+                    grid_px[j, i] += w * mvx
+                    grid_py[j, i] += w * mvy
+                    grid_vol[j, i] += w * vol
+                    grid_area[j, i] += w * a
+                    grid_fx[j, i] -= sxx * gwx + sxy * gwy
+                    grid_fy[j, i] -= sxy * gwx + syy * gwy
+
+    @numba.njit(cache=True, nogil=True, fastmath=True)
+    def _p2g_o2(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy,
+             grid_mass, grid_px, grid_py, grid_fx, grid_fy, grid_vol, grid_area):
+        idx = 1.0 / dx
+        idy = 1.0 / dy
+        wx = np.empty(3)
+        wy = np.empty(3)
+        dwx = np.empty(3)
+        dwy = np.empty(3)
+        for p in range(pos.shape[0]):
+            fx = (pos[p, 0] - gx0) * idx
+            fy = (pos[p, 1] - gy0) * idy
+            bi, wx[0], wx[1], wx[2], dwx[0], dwx[1], dwx[2] = _w2(fx)
+            bj, wy[0], wy[1], wy[2], dwy[0], dwy[1], dwy[2] = _w2(fy)
+            m = mass[p]
+            mvx = m * vel[p, 0]
+            mvy = m * vel[p, 1]
+            vol = volume[p]
+            a = area[p]
+            sxx = a * stress[p, 0]
+            syy = a * stress[p, 1]
+            sxy = a * stress[p, 2]
+            for aa in range(3):
+                j = bj + aa
+                for bb in range(3):
                     i = bi + bb
                     w = wy[aa] * wx[bb]
                     gwx = wy[aa] * dwx[bb] * idx
@@ -368,11 +402,10 @@ if numba is not None:
                 out_dvy[j, i] = uy - vy0
 
     @numba.njit(cache=True, nogil=True, fastmath=True)
-    def _g2p(pos, vel, volume, area, height, stress, dzdx, dzdy, gvx, gvy, gdvx, gdvy,
-             gx0, gy0, dx, dy, j0, i0, order, dt, flip, rho, g, k_earth, k_act, k_pass):
+    def _g2p_o1(pos, vel, volume, area, height, stress, dzdx, dzdy, gvx, gvy, gdvx, gdvy,
+             gx0, gy0, dx, dy, j0, i0, dt, flip, rho, g, k_earth, k_act, k_pass):
         idx = 1.0 / dx
         idy = 1.0 / dy
-        nb = order + 1
         wx = np.empty(3)
         wy = np.empty(3)
         dwx = np.empty(3)
@@ -381,12 +414,8 @@ if numba is not None:
         for p in range(pos.shape[0]):
             fx = (pos[p, 0] - gx0) * idx
             fy = (pos[p, 1] - gy0) * idy
-            if order == 1:
-                bi, wx[0], wx[1], wx[2], dwx[0], dwx[1], dwx[2] = _w1(fx)
-                bj, wy[0], wy[1], wy[2], dwy[0], dwy[1], dwy[2] = _w1(fy)
-            else:
-                bi, wx[0], wx[1], wx[2], dwx[0], dwx[1], dwx[2] = _w2(fx)
-                bj, wy[0], wy[1], wy[2], dwy[0], dwy[1], dwy[2] = _w2(fy)
+            bi, wx[0], wx[1], wx[2], dwx[0], dwx[1], dwx[2] = _w1(fx)
+            bj, wy[0], wy[1], wy[2], dwy[0], dwy[1], dwy[2] = _w1(fy)
             vpx = 0.0
             vpy = 0.0
             dvx = 0.0
@@ -397,9 +426,74 @@ if numba is not None:
             l11 = 0.0
             slx = 0.0
             sly = 0.0
-            for aa in range(nb):
+            for aa in range(2):
                 j = bj + aa
-                for bb in range(nb):
+                for bb in range(2):
+                    i = bi + bb
+                    w = wy[aa] * wx[bb]
+                    gwx = wy[aa] * dwx[bb] * idx
+                    gwy = dwy[aa] * wx[bb] * idy
+                    vx = gvx[j, i]
+                    vy = gvy[j, i]
+                    vpx += w * vx
+                    vpy += w * vy
+                    dvx += w * gdvx[j, i]
+                    dvy += w * gdvy[j, i]
+                    l00 += vx * gwx
+                    l01 += vx * gwy
+                    l10 += vy * gwx
+                    l11 += vy * gwy
+                    slx += w * dzdx[j0 + j, i0 + i]
+                    sly += w * dzdy[j0 + j, i0 + i]
+            vel[p, 0] = flip * (vel[p, 0] + dvx) + (1.0 - flip) * vpx
+            vel[p, 1] = flip * (vel[p, 1] + dvy) + (1.0 - flip) * vpy
+            pos[p, 0] += dt * (vpx - 0.5 * dvx)
+            pos[p, 1] += dt * (vpy - 0.5 * dvy)
+            J = (1.0 + dt * l00) * (1.0 + dt * l11) - dt * dt * l01 * l10
+            a = area[p] * J
+            area[p] = a
+            h = volume[p] / a
+            height[p] = h
+            if k_act < 0.0:
+                K = k_earth
+            elif l00 + l11 > 0.0:
+                K = k_act
+            else:
+                K = k_pass
+            P = half_rg * K * h * h / (1.0 + slx * slx + sly * sly)
+            stress[p, 0] = -P
+            stress[p, 1] = -P
+            stress[p, 2] = 0.0
+
+
+    @numba.njit(cache=True, nogil=True, fastmath=True)
+    def _g2p_o2(pos, vel, volume, area, height, stress, dzdx, dzdy, gvx, gvy, gdvx, gdvy,
+             gx0, gy0, dx, dy, j0, i0, dt, flip, rho, g, k_earth, k_act, k_pass):
+        idx = 1.0 / dx
+        idy = 1.0 / dy
+        wx = np.empty(3)
+        wy = np.empty(3)
+        dwx = np.empty(3)
+        dwy = np.empty(3)
+        half_rg = 0.5 * rho * g
+        for p in range(pos.shape[0]):
+            fx = (pos[p, 0] - gx0) * idx
+            fy = (pos[p, 1] - gy0) * idy
+            bi, wx[0], wx[1], wx[2], dwx[0], dwx[1], dwx[2] = _w2(fx)
+            bj, wy[0], wy[1], wy[2], dwy[0], dwy[1], dwy[2] = _w2(fy)
+            vpx = 0.0
+            vpy = 0.0
+            dvx = 0.0
+            dvy = 0.0
+            l00 = 0.0
+            l01 = 0.0
+            l10 = 0.0
+            l11 = 0.0
+            slx = 0.0
+            sly = 0.0
+            for aa in range(3):
+                j = bj + aa
+                for bb in range(3):
                     i = bi + bb
                     w = wy[aa] * wx[bb]
                     gwx = wy[aa] * dwx[bb] * idx
@@ -446,8 +540,9 @@ def p2g(pos, vel, mass, volume, area, stress, *, gx0, gy0, dx, dy, order,
                              grid_fy=grid_fy, grid_vol=grid_vol, grid_area=grid_area)
     if grid_area is None:
         grid_area = np.zeros_like(grid_mass)
-    _p2g(pos, vel, mass, volume, area, stress, float(gx0), float(gy0), float(dx), float(dy), int(order),
-         grid_mass, grid_px, grid_py, grid_fx, grid_fy, grid_vol, grid_area)
+    f = _p2g_o1 if order == 1 else _p2g_o2
+    f(pos, vel, mass, volume, area, stress, float(gx0), float(gy0), float(dx), float(dy),
+      grid_mass, grid_px, grid_py, grid_fx, grid_fy, grid_vol, grid_area)
 
 
 def grid_update(grid_mass, grid_px, grid_py, grid_fx, grid_fy, grid_vol, dzdx, dzdy, hxx, hxy, hyy,
@@ -474,9 +569,10 @@ def g2p(pos, vel, volume, area, height, stress, dzdx, dzdy, gvx, gvy, gdvx, gdvy
         return g2p_reference(pos, vel, volume, area, height, stress, dzdx, dzdy, gvx, gvy, gdvx, gdvy,
                              gx0=gx0, gy0=gy0, dx=dx, dy=dy, j0=j0, i0=i0, order=order, dt=dt, flip=flip,
                              rho=rho, g=g, k_earth=k_earth, k_act=k_act, k_pass=k_pass)
-    _g2p(pos, vel, volume, area, height, stress, dzdx, dzdy, gvx, gvy, gdvx, gdvy,
-         float(gx0), float(gy0), float(dx), float(dy), int(j0), int(i0), int(order), float(dt), float(flip),
-         float(rho), float(g), float(k_earth), float(k_act), float(k_pass))
+    f = _g2p_o1 if order == 1 else _g2p_o2
+    f(pos, vel, volume, area, height, stress, dzdx, dzdy, gvx, gvy, gdvx, gdvy,
+      float(gx0), float(gy0), float(dx), float(dy), int(j0), int(i0), float(dt), float(flip),
+      float(rho), float(g), float(k_earth), float(k_act), float(k_pass))
 
 
 # --- per-step reductions and the outflow test, one pass each ------------------------------------------
