@@ -137,6 +137,35 @@ def cmd_run(a) -> int:
     return 0
 
 
+def cmd_convert(a) -> int:
+    from .convert.columns_to_points import ConvertOptions
+    from .convert.pipeline import run_convert
+    from .parallel.decomposition import make_decomposition
+    dec = make_decomposition()
+    tag = f"[dampm r{dec.rank}/{dec.size}]" if dec.size > 1 else "[dampm]"
+    say = (lambda m: None) if (a.quiet or dec.rank) else (lambda m: print(f"{tag} {m}", file=sys.stderr, flush=True))
+    region = None
+    if a.region:
+        try:
+            region = _csv_floats(a.region, "--region", 4)
+        except InputError:
+            region = Path(a.region)
+    opts = ConvertOptions(a.spacing_z, placement=a.placement, vertical_velocity=a.vertical_velocity,
+                          profile=a.profile, k0=a.k0)
+    formats = [f.strip() for f in (a.format or "h5").split(",")]
+    try:
+        rep = run_convert(a.input, a.output, opts, region=region, drop_nonfinite=a.drop_nonfinite, dtm=a.dtm,
+                          formats=formats, dec=dec, progress=say)
+    except Exception as exc:
+        if dec.size > 1:
+            print(f"{tag} error: {exc}", file=sys.stderr, flush=True)
+            dec.abort(EXIT_INPUT if isinstance(exc, InputError) else 1)
+        raise
+    if a.json and dec.rank == 0:
+        print(json.dumps(rep, default=str))
+    return 0
+
+
 def cmd_info(a) -> int:
     from .info import format_text, summarize
     s = summarize(a.file)
@@ -194,6 +223,21 @@ RUN_HELP = textwrap.dedent("""\
       dampm info runs/alr --json
 
     exit codes: 0 done, 2 bad input or a run that cannot continue (message names where), 130 interrupted.
+    """)
+
+CONVERT_HELP = textwrap.dedent("""\
+    Algorithm 2 of the reference paper: each depth-averaged column becomes M_p = max(1, floor(h_p/r))
+    fully 3D material points at its horizontal position, from the terrain (bilinear, as the solver's
+    G2P) to the free surface, with mass and volume m_p/M_p, V_p/M_p, the column's horizontal velocity
+    and a geostatic stress. Mass, volume and momentum of the 3D set are checked against the columns by
+    global reductions. With mpiexec -n N the columns are split into chunks of equal 3D point counts;
+    the output is identical for any N. Columns outside --region stay depth-averaged (reported).
+
+    examples:
+      dampm convert runs/alr --spacing-z 0.25 -o points.h5
+      mpiexec -n 2 dampm convert runs/alr/checkpoints/ckpt_00001343.h5 --spacing-z 0.1 \\
+          --region 255700,380000,255900,380200 -o impact.h5
+      dampm convert particles.h5 --spacing-z 0.1 --placement midlayer --vertical-velocity terrain -o p.h5
     """)
 
 INFO_HELP = textwrap.dedent("""\
@@ -273,6 +317,28 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--json", action="store_true", help="print the run summary as JSON")
     q.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
     q.set_defaults(func=cmd_run)
+
+    q = sub.add_parser("convert", help="columns to fully 3D particles (Algorithm 2; mpiexec -n N for chunks over ranks)",
+                       description=CONVERT_HELP, formatter_class=_Formatter)
+    q.add_argument("input", help="a checkpoint, a run folder (its newest checkpoint) or a particle file of columns")
+    q.add_argument("--spacing-z", type=float, required=True, metavar="R",
+                   help="vertical spacing r [m] of the 3D points: M_p = max(1, floor(h_p / r)) per column")
+    q.add_argument("--region", metavar="XMIN,YMIN,XMAX,YMAX|FILE",
+                   help="convert only the columns inside this box or polygon (Ω3D); the others are reported")
+    q.add_argument("--placement", choices=("paper", "midlayer"), default="paper",
+                   help="paper: eq. (2), from the terrain to the free surface; midlayer: slice centroids")
+    q.add_argument("--vertical-velocity", choices=("zero", "terrain"), default="zero",
+                   help="zero (the paper's) or w = u . grad Z (follows the terrain)")
+    q.add_argument("--profile", choices=("uniform", "bagnold"), default="uniform",
+                   help="vertical velocity profile; both keep the column's momentum exactly")
+    q.add_argument("--k0", type=float, default=0.5, help="lateral earth pressure at rest of the geostatic stress")
+    q.add_argument("--dtm", metavar="FILE", help="terrain (default: the one recorded in the input)")
+    q.add_argument("--drop-nonfinite", action="store_true", help="leave out columns with NaN/Inf (mass reported)")
+    q.add_argument("-o", "--output", required=True, metavar="OUT.h5", help="3D particle file (HDF5)")
+    q.add_argument("--format", metavar="LIST", help="h5 (always), csv, json (gathered on rank 0)")
+    q.add_argument("--json", action="store_true", help="print the report as JSON")
+    q.add_argument("-q", "--quiet", action="store_true")
+    q.set_defaults(func=cmd_convert)
 
     q = sub.add_parser("info", help="summary of any file dampm writes", description=INFO_HELP,
                        formatter_class=_Formatter)
