@@ -248,12 +248,12 @@ def read_terrain(path, *, crs=None, bbox=None, window=None, nodata: str = "error
         c0, r0, w, h = 0, 0, cols, rows
     arr = arr[r0:r0 + h, c0:c0 + w]
     valid = valid[r0:r0 + h, c0:c0 + w] & np.isfinite(arr)
-    transform = transform * transform.translation(c0, r0)
+    transform = transform @ transform.translation(c0, r0)
     if not valid.all():
         bad = np.argwhere(~valid)
         if nodata not in ("nearest", "outside"):
             rr, cc = bad[0]
-            xb, yb = transform * (cc + 0.5, rr + 0.5)
+            xb, yb = transform @ (cc + 0.5, rr + 0.5)
             raise InputError(f"{len(bad)} nodata nodes inside the domain (first at x={xb:.2f}, y={yb:.2f})", file=path,
                              field="nodata", fix="crop the domain (terrain.bbox / --bbox) to valid data, or treat nodata as outside "
                                     "the domain with terrain.nodata = 'outside' (--nodata outside), or fill it "
