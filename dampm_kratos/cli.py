@@ -130,7 +130,9 @@ def cmd_run(a) -> int:
             # one failing rank aborts the whole job with its message instead of hanging the others
             kind = "error" if isinstance(exc, DampmError) else f"internal error ({type(exc).__name__})"
             print(f"{tag} {kind}: {exc}", file=sys.stderr, flush=True)
-            dec.abort(EXIT_INPUT if isinstance(exc, InputError) else 1)
+            # the exit codes of a one-rank run (main): 3 failed check, 2 bad input or a run that cannot go on
+            dec.abort(EXIT_CHECK if isinstance(exc, ConservationError) else
+                      EXIT_INPUT if isinstance(exc, DampmError) else 1)
         raise
     if a.json and summary is not None:
         print(json.dumps(summary, default=str))

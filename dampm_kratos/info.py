@@ -6,6 +6,14 @@ The JSON keys are a stable interface: ``kind``, ``count``, ``total_mass`` [kg], 
 ``input_mass`` and ``errors`` (relative conservation errors: ``volume_vs_input``, ``mass_vs_input``,
 and ``volume_vs_exact``, ``mass_vs_exact`` where the exact integral is known).
 Totals are always recomputed from the particle arrays, never copied from stored metadata.
+
+Solver checkpoints (``DIR/checkpoints/ckpt_<step>.h5``) have ``kind = 'checkpoint'`` and the particle keys
+above plus ``time`` [s], ``step``, ``steps_total``, ``ranks`` (that wrote it), ``reason``, ``dt`` [s],
+``outflow_mass`` [kg] and ``mass_start`` [kg]. For a checkpoint ``input_mass`` and ``input_volume`` are the
+totals at the start of the run, and ``errors`` holds the mass balance of the run (``mass_vs_input``,
+``volume_vs_input``: the relative difference of what is in the domain plus the outflow from the start).
+A run folder (``dampm run --out DIR``) is reported as its newest complete checkpoint, plus ``run`` (the
+``run.json`` summary, None while the run has not ended) and ``checkpoints`` (how many there are).
 """
 from __future__ import annotations
 
@@ -52,6 +60,24 @@ def summarize_particles(parts, attrs: dict) -> dict:
         out["height"] = {"min": float(h.min()), "max": float(h.max()), "mean": float(h.mean())}
         a = parts["area"]
         out["area"] = {"min": float(a.min()), "max": float(a.max()), "total": float(a.sum())}
+    if parts.kind == "points3d" and len(parts):
+        # points per column from the `column` field (run lengths when sorted, as dampm convert writes them)
+        c = parts["column"]
+        d = np.diff(c)
+        if np.all(d >= 0):
+            cuts = np.flatnonzero(d) + 1
+            per = np.diff(np.concatenate([[0], cuts, [len(c)]]))
+        else:
+            per = np.unique(c, return_counts=True)[1]
+        out["points_per_column"] = {"columns": int(len(per)), "min": int(per.min()), "max": int(per.max()),
+                                    "mean": float(per.mean())}
+        if rep.get("totals_columns"):
+            # the conversion's report (dampm convert), and the totals recomputed here against its columns
+            tc = rep["totals_columns"]
+            rel = lambda a, b: abs(a - b) / abs(b) if b else None  # noqa: E731
+            out["errors"] = {"mass_vs_columns": rel(out["total_mass"], tc["mass"]),
+                             "volume_vs_columns": rel(out["total_volume"], tc["volume"])}
+            out["conversion"] = rep
     for k in ("config_hash", "package_version", "schema_version"):
         if k in attrs:
             out[k] = attrs[k]
@@ -60,17 +86,72 @@ def summarize_particles(parts, attrs: dict) -> dict:
     return out
 
 
+CHECKPOINT_KEYS = ("time", "step", "steps_total", "ranks", "reason", "dt", "outflow_mass", "mass_start")
+
+
+def summarize_checkpoint(path) -> dict:
+    """Summary of a solver checkpoint (read and verified as a restart would, checksums included)."""
+    from .checkpoint import read_checkpoint
+    parts, info, _, _ = read_checkpoint(path)
+    out = summarize_particles(parts, {k: v for k, v in info.items() if k != "report"})
+    out["kind"] = "checkpoint"
+    for k in CHECKPOINT_KEYS:
+        if k in info:
+            out[k] = info[k]
+    for k in ("physics_hash", "density"):
+        if k in info:
+            out[k] = info[k]
+    m0, density = info.get("mass_start"), info.get("density")
+    if m0 and density:
+        outflow = float(info.get("outflow_mass") or 0.0)
+        v0 = m0 / density
+        out["input_mass"] = m0
+        out["input_volume"] = v0
+        out["errors"] = {"mass_vs_input": abs(out["total_mass"] + outflow - m0) / m0,
+                         "volume_vs_input": abs(out["total_volume"] + outflow / density - v0) / v0}
+    out["file"] = str(path)
+    return out
+
+
+def summarize_run(folder) -> dict:
+    """Summary of a run folder: its newest complete checkpoint, ``run`` (run.json) and ``checkpoints``."""
+    from .checkpoint import latest_checkpoint, list_checkpoints
+    folder = Path(folder)
+    cps = list_checkpoints(folder)
+    if not cps:
+        what = "a run folder without checkpoints" if (folder / "run.json").exists() else "not a run folder"
+        raise InputError(f"{what}: no checkpoints/ckpt_<step>.h5 in it", file=folder,
+                         fix="give the --out folder of a dampm run (or one of its checkpoints or other files)")
+    out = summarize_checkpoint(latest_checkpoint(folder))
+    run = None
+    if (folder / "run.json").exists():
+        try:
+            run = json.loads((folder / "run.json").read_text())
+        except json.JSONDecodeError as exc:
+            raise InputError(f"run.json is not valid JSON ({exc})", file=folder / "run.json",
+                             fix="the run was interrupted while writing it: rerun or restart the run") from None
+    out["run"] = run
+    out["checkpoints"] = len(cps)
+    out["folder"] = str(folder)
+    return out
+
+
 def summarize(path) -> dict:
-    """Summary dictionary of a toolkit file (see the module docstring for the keys)."""
+    """Summary dictionary of a toolkit file or run folder (see the module docstring for the keys)."""
     path = Path(path)
     if not path.exists():
         raise InputError("file not found", file=path, fix="check the path")
+    if path.is_dir():
+        return summarize_run(path)
     suf = path.suffix.lower()
     if suf in (".h5", ".hdf5"):
         from .io.particle_files import open_h5, read_h5_group, root_attrs
         with open_h5(path) as h5:
             attrs = root_attrs(h5)
             kind = attrs.get("kind")
+        if kind == "checkpoint":
+            return summarize_checkpoint(path)
+        with open_h5(path) as h5:
             if "particles" not in h5 or kind not in ("columns", "points3d"):
                 raise InputError(f"no particle set in this file (kind {kind!r})", file=path, field="kind")
             parts = read_h5_group(h5["particles"], kind, path=path)
@@ -130,6 +211,8 @@ def format_text(s: dict) -> str:
             v = f"{v:.10g}"
         elif isinstance(v, list) and v and isinstance(v[0], float):
             v = "[" + ", ".join(f"{x:.6g}" for x in v) + "]"
+        elif isinstance(v, dict) and any(isinstance(b, (dict, list)) for b in v.values()):
+            v = json.dumps(v, default=str)
         elif isinstance(v, dict):
             v = ", ".join(f"{a}={b:.3e}" if isinstance(b, float) else f"{a}={b}" for a, b in v.items())
         lines.append(f"{k:>16}: {v}")

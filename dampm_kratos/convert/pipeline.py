@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__
-from ..errors import InputError
+from ..errors import InputError, MemoryLimitError
 from ..io.atomic import atomic_path
 from ..io.particle_files import FORMAT, SCHEMA_VERSION, open_h5, read_h5_group, root_attrs
 from ..particles.particleset import ParticleSet
@@ -129,10 +129,20 @@ def run_convert(inp, output, opts: ConvertOptions, *, region=None, drop_nonfinit
         sel &= ~bad
     outside = {"count": int((~sel).sum() - dropped["count"]), "mass": float(cols["mass"][~sel & ~bad].sum())}
     sub = cols.subset(sel)
+    # the memory check on a float count first: a tiny spacing gives per-column counts or a total beyond
+    # int64 (h/r = 1e16 per column overflows the sum), which must be refused, not wrapped around
+    estimate = float(np.maximum(1.0, np.floor(sub["height"] / opts.spacing_z)).sum())
+    try:
+        check_memory(estimate, max_memory_fraction, schema=POINTS3D, field="--spacing-z", what="3D points")
+    except MemoryLimitError as exc:
+        from ..particles.generate import PEAK_FACTOR, available_memory
+        nmax = max_memory_fraction * available_memory() / (PEAK_FACTOR * POINTS3D.bytes_per_particle)
+        r_min = float(sub["height"].sum()) / max(nmax - len(sub), 1.0)
+        raise MemoryLimitError(exc.message, field="--spacing-z",
+                               fix=f"give --spacing-z {r_min:.3g} or more (at most {nmax:.3g} 3D points fit), convert "
+                                   f"a part with --region, or run on a machine with more memory") from None
     counts = points_per_column(sub["height"], opts.spacing_z)
     total = int(counts.sum())
-    check_memory(total, max_memory_fraction / max(dec.size, 1) * dec.size, schema=POINTS3D, field="--spacing-z",
-                 what="3D points")
     b = chunk_bounds(counts, dec.size)
     a0, a1 = int(b[dec.rank]), int(b[dec.rank + 1])
     id0 = int(counts[:a0].sum())
@@ -141,6 +151,7 @@ def run_convert(inp, output, opts: ConvertOptions, *, region=None, drop_nonfinit
     t1 = time.perf_counter()
     pts = convert_columns(chunk, terrain, opts, id0=id0)
     t_conv = time.perf_counter() - t1
+    t1 = time.perf_counter()
     # conservation: points against the selected columns, by global reductions
     zc = terrain.interpolate(terrain.dzdx, chunk["position"][:, 0], chunk["position"][:, 1]) if opts.vertical_velocity == "terrain" else None
     wz = ((chunk["velocity"][:, 0] * zc + chunk["velocity"][:, 1] *
@@ -170,6 +181,7 @@ def run_convert(inp, output, opts: ConvertOptions, *, region=None, drop_nonfinit
     if rep_in.get("exact_mass") is not None and region is None and len(vel) and np.all(vel == vel[0]):
         report["eq4"] = eq4_errors(pts["mass"], pts["volume"], pts["mass"] * pts["velocity"][:, 0],
                                    rep_in["exact_mass"], rep_in["exact_mass"] * vel[0, 0], dec)
+    t_checks = time.perf_counter() - t1
     # write: rank 0 creates the file, every rank writes its rows, rank 0 renames it into place
     t2 = time.perf_counter()
     out_attrs = {"format": FORMAT, "kind": "points3d", "schema_version": SCHEMA_VERSION,
@@ -215,7 +227,7 @@ def run_convert(inp, output, opts: ConvertOptions, *, region=None, drop_nonfinit
                 write_csv(output.with_suffix(".csv"), full)
             if "json" in formats:
                 write_json(output.with_suffix(".json"), full, {"crs": terrain.crs})
-    report["timings"] = {"read": t_read, "convert": t_conv, "write": t_write}
+    report["timings"] = {"read": t_read, "convert": t_conv, "checks": t_checks, "write": t_write}
     e = report["errors"]
     say(f"{total} 3D points from {len(sub)} columns on {dec.size} rank(s) "
         f"({outside['count']} columns outside the region, {dropped['count']} dropped); "

@@ -163,7 +163,8 @@ class Run:
         pk = Peaks(**peaks) if peaks is not None else None
         self.solver = Solver(terrain, parts, self.phys, dec, time=info["time"], step=int(info["step"]),
                              outflow_mass=info["outflow_mass"], peaks=pk,
-                             arrival_threshold=case.outputs.arrival_threshold, peak_ke=info["peak_kinetic_energy"])
+                             arrival_threshold=case.outputs.arrival_threshold, peak_ke=info["peak_kinetic_energy"],
+                             initial_stress=False)   # the checkpoint's stress is part of the state
         self.solver.dt = info["dt"]
         self.rows = rows
         self.report = None
@@ -262,10 +263,13 @@ class Run:
                     if "non-finite" in str(exc):
                         raise SolverFault(f"{exc}; the last good checkpoint is kept in {self.out / 'checkpoints'}",
                                           details=exc.details) from None
-                    self.rows.append(dict(getattr(self, "_last_row", {})) or {c: 0.0 for c in TS_COLUMNS})
-                    self.checkpoint("time-step collapse")
+                    # the failed step changed nothing: the state is the one after the last row
+                    reason = "time-step collapse" if "collapsed" in str(exc) else "fault"
+                    path = self.checkpoint(reason)
                     self.write_timeseries()
-                    raise
+                    path = dec.bcast(path)
+                    dec.barrier()      # no rank aborts the job before rank 0 has written the checkpoint
+                    raise SolverFault(f"{exc}; checkpoint {path}", details=exc.details) from None
                 self.rows.append(row)
                 self._last_row = row
                 now = _time.perf_counter()

@@ -94,10 +94,13 @@ class Solver:
         Mass removed at the DTM boundary so far (global).
     peaks : Peaks, optional
     arrival_threshold : float, m
+    initial_stress : bool
+        Replace the particles' stress by the at-rest value ``σ = −P I`` of their thickness and slope (a
+        fresh start); False keeps the stress they carry (a restart from a checkpoint).
     """
 
     def __init__(self, terrain, particles: ParticleSet, physics, decomposition=None, *, time=0.0, step=0,
-                 outflow_mass=0.0, peaks=None, arrival_threshold=0.01, peak_ke=0.0):
+                 outflow_mass=0.0, peaks=None, arrival_threshold=0.01, peak_ke=0.0, initial_stress=True):
         self.terrain = terrain
         self.tf = TerrainFields.from_terrain(terrain)
         self.phys = physics
@@ -112,7 +115,8 @@ class Solver:
         self.dt = 0.0
         self.box = None
         self._stats = None
-        self._initial_stress()
+        if initial_stress:
+            self._initial_stress()
 
     # --- helpers ---------------------------------------------------------------------------------
     def _cells(self, pos):
@@ -226,9 +230,12 @@ class Solver:
             raise SolverFault("no material left in the domain (all of it flowed out)")
         dt = self.time_step(ext[0], limit)
         if dt < ph.dt_min and (limit is None or dt < limit):
+            where = self._fastest()     # collective: every rank takes this branch (ext and dt are global)
+            at = (f" at x = {where['position'][0]:.2f} m, y = {where['position'][1]:.2f} m (particle "
+                  f"{where['id']}, h = {where['height']:.3g} m)") if where else ""
             raise SolverFault(f"the time step collapsed to {dt:.3g} s (< time.dt_min = {ph.dt_min:g} s) at "
-                              f"t = {self.time:.4g} s; the fastest material moves at {ext[0]:.4g} m/s",
-                              details=self._fastest())
+                              f"t = {self.time:.4g} s; the fastest material moves at {ext[0]:.4g} m/s{at}",
+                              details=where)
         act = self.active_box(ext)
         self.rebalance(act)
         self.box = box = self.local_box(act)
@@ -294,12 +301,17 @@ class Solver:
                 "centroid_x": cx, "centroid_y": cy}
 
     def _fastest(self):
-        if not len(self.p):
-            return {}
-        v = self.p["velocity"]
-        k = int(np.argmax(np.hypot(v[:, 0], v[:, 1])))
-        return {"id": int(self.p["id"][k]), "position": self.p["position"][k].tolist(),
-                "velocity": v[k].tolist(), "height": float(self.p["height"][k])}
+        """The particle with the largest CFL speed ``|v| + sqrt(g h)`` over all ranks (collective)."""
+        local = {}
+        if len(self.p):
+            v, h = self.p["velocity"], self.p["height"]
+            c = np.hypot(v[:, 0], v[:, 1]) + np.sqrt(self.phys.g * np.maximum(h, 0.0))
+            k = int(np.argmax(c))
+            local = {"speed": float(c[k]), "id": int(self.p["id"][k]), "position": self.p["position"][k].tolist(),
+                     "velocity": v[k].tolist(), "height": float(h[k])}
+        found = self.dec.gather(local, 0)
+        best = max((d for d in found if d), key=lambda d: d["speed"], default={}) if found is not None else None
+        return self.dec.bcast(best, 0)
 
     def _nonfinite(self):
         bad = ~(np.isfinite(self.p["position"]).all(1) & np.isfinite(self.p["velocity"]).all(1))

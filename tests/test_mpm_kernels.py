@@ -1,0 +1,284 @@
+"""The compiled DAMPM kernels (numba) agree with their numpy references to round-off, on random states.
+
+Covers :func:`dampm_kratos.kernels.mpm.p2g`, :func:`~dampm_kratos.kernels.mpm.grid_update` (every rheology,
+with and without the curvature term and the summed column areas, dry and empty nodes) and
+:func:`~dampm_kratos.kernels.mpm.g2p` (constant and Savage–Hutter active/passive earth pressure), for the
+linear (order 1) and quadratic B-spline (order 2) bases, on a local box offset inside a global terrain
+grid and on the interleaved (strided) node arrays the solver passes. Also: the identities the transfers
+must keep (partition of unity, internal forces summing to zero), :func:`stress_reference` against the
+stress G2P writes, and the implicit resistance solving its own equation.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from dampm_kratos.dampm.rheology import savage_hutter_k
+from dampm_kratos.kernels import mpm
+
+needs_numba = pytest.mark.skipif(mpm.numba is None, reason="numba is not installed: only the references exist")
+
+SEEDS = [0, 1, 2]
+ORDERS = [1, 2]
+MODELS = [mpm.FRICTIONLESS, mpm.COULOMB, mpm.VOELLMY, mpm.BINGHAM, mpm.HERSCHEL_BULKLEY]
+RTOL = 1e-12   # the compiled kernels use fastmath: sums are reassociated
+
+
+def close(a, b, rtol=RTOL):
+    """Equal to ``rtol`` of the array's scale (zeros stay comparable)."""
+    a, b = np.asarray(a), np.asarray(b)
+    scale = max(float(np.max(np.abs(b))), 1e-300)
+    return float(np.max(np.abs(a - b))) <= rtol * scale
+
+
+# --- random states ---------------------------------------------------------------------------------------
+
+class State:
+    """A global terrain grid, a local box inside it and particles whose stencils lie in the box."""
+
+    def __init__(self, seed, order, n=400):
+        rng = np.random.default_rng(seed)
+        self.rng = rng
+        self.order = order
+        self.NY, self.NX = 30, 40
+        self.j0, self.i0 = int(rng.integers(0, 8)), int(rng.integers(0, 10))
+        self.ny, self.nx = int(rng.integers(8, 30 - self.j0)), int(rng.integers(8, 40 - self.i0))
+        self.dx, self.dy = rng.uniform(0.5, 3.0), rng.uniform(0.5, 3.0)
+        self.gx0, self.gy0 = rng.uniform(-1e3, 1e3), rng.uniform(-1e3, 1e3)
+        shape = (self.NY, self.NX)
+        self.dzdx = rng.normal(0.0, 0.6, shape)
+        self.dzdy = rng.normal(0.0, 0.6, shape)
+        self.hxx, self.hxy, self.hyy = (rng.normal(0.0, 0.05, shape) for _ in range(3))
+        # particles: local coordinates (in cells) in [1, n - 2] keep the 3 x 3 stencil inside the box
+        fx = rng.uniform(1.0, self.nx - 2.0, n)
+        fy = rng.uniform(1.0, self.ny - 2.0, n)
+        fx[:8] = np.floor(fx[:8])           # some exactly on nodes and half-nodes (branch points)
+        fy[8:16] = np.floor(fy[8:16]) + 0.5
+        self.pos = np.column_stack([self.gx0 + fx * self.dx, self.gy0 + fy * self.dy])
+        self.vel = rng.normal(0.0, 3.0, (n, 2))
+        self.area = rng.uniform(0.05, 1.0, n) * self.dx * self.dy
+        self.height = rng.uniform(0.01, 3.0, n)
+        self.volume = self.area * self.height
+        self.mass = 1000.0 * self.volume * rng.uniform(0.9, 1.1, n)
+        self.stress = rng.normal(0.0, 1e4, (n, 3))
+
+    def grids(self, k, interleaved):
+        """``k`` zeroed node arrays of the local box: separate, or strided views of one (ny, nx, k) array."""
+        if interleaved:
+            a = np.zeros((self.ny, self.nx, k))
+            return [a[..., c] for c in range(k)]
+        return [np.zeros((self.ny, self.nx)) for _ in range(k)]
+
+
+def _p2g(f, s, interleaved):
+    g = s.grids(7, interleaved)
+    f(s.pos, s.vel, s.mass, s.volume, s.area, s.stress, gx0=s.gx0, gy0=s.gy0, dx=s.dx, dy=s.dy, order=s.order,
+      grid_mass=g[0], grid_px=g[1], grid_py=g[2], grid_fx=g[3], grid_fy=g[4], grid_vol=g[5], grid_area=g[6])
+    return g
+
+
+# --- P2G -------------------------------------------------------------------------------------------------
+
+@needs_numba
+@pytest.mark.parametrize("order", ORDERS)
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("interleaved", [False, True])
+def test_p2g_matches_reference(seed, order, interleaved):
+    s = State(seed, order)
+    ref = _p2g(mpm.p2g_reference, s, False)
+    got = _p2g(mpm.p2g, s, interleaved)
+    for name, a, b in zip(("mass", "px", "py", "fx", "fy", "vol", "area"), got, ref):
+        assert close(a, b), name
+
+
+@pytest.mark.parametrize("order", ORDERS)
+@pytest.mark.parametrize("seed", SEEDS)
+def test_p2g_conserves(seed, order):
+    """Partition of unity: the grid holds the particles' mass, momentum, volume and area; the internal
+    forces sum to zero (Σ_i ∇w_i = 0)."""
+    s = State(seed, order)
+    gm, gpx, gpy, gfx, gfy, gvol, garea = _p2g(mpm.p2g, s, True)
+    assert math.isclose(gm.sum(), s.mass.sum(), rel_tol=1e-13)
+    assert math.isclose(gvol.sum(), s.volume.sum(), rel_tol=1e-13)
+    assert math.isclose(garea.sum(), s.area.sum(), rel_tol=1e-13)
+    assert math.isclose(gpx.sum(), s.mass @ s.vel[:, 0], rel_tol=1e-11, abs_tol=1e-9 * np.abs(s.mass) @ np.abs(s.vel[:, 0]))
+    assert math.isclose(gpy.sum(), s.mass @ s.vel[:, 1], rel_tol=1e-11, abs_tol=1e-9 * np.abs(s.mass) @ np.abs(s.vel[:, 1]))
+    assert abs(gfx.sum()) <= 1e-11 * np.abs(gfx).sum()
+    assert abs(gfy.sum()) <= 1e-11 * np.abs(gfy).sum()
+
+
+def test_p2g_without_area_accumulator():
+    """``grid_area`` is optional; the other accumulators do not depend on it."""
+    s = State(5, 2)
+    full = _p2g(mpm.p2g, s, False)
+    g = s.grids(6, False)
+    mpm.p2g(s.pos, s.vel, s.mass, s.volume, s.area, s.stress, gx0=s.gx0, gy0=s.gy0, dx=s.dx, dy=s.dy, order=2,
+            grid_mass=g[0], grid_px=g[1], grid_py=g[2], grid_fx=g[3], grid_fy=g[4], grid_vol=g[5])
+    for a, b in zip(g, full[:6]):
+        assert np.array_equal(a, b)
+
+
+# --- nodal update ------------------------------------------------------------------------------------------
+
+def _node_state(s):
+    """Summed node values with empty nodes, thin (dry) nodes and partly covered nodes."""
+    rng = s.rng
+    shape = (s.ny, s.nx)
+    cover = rng.uniform(0.05, 1.2, shape) * s.dx * s.dy
+    h = rng.uniform(0.02, 3.0, shape)
+    h[rng.random(shape) < 0.1] = 1e-8                       # below H_DRY
+    vol = cover * h
+    m = 1000.0 * vol
+    empty = rng.random(shape) < 0.15
+    m[empty] = 0.0
+    vol[empty] = 0.0
+    cover[empty] = 0.0
+    vx, vy = rng.normal(0.0, 4.0, shape), rng.normal(0.0, 4.0, shape)
+    vx[rng.random(shape) < 0.05] = 0.0                      # some at rest
+    vy[vx == 0.0] = 0.0
+    fx, fy = rng.normal(0.0, 5.0, shape) * m, rng.normal(0.0, 5.0, shape) * m
+    return m, m * vx, m * vy, fx, fy, vol, cover
+
+
+def _grid_update(f, s, nodes, model, curvature, with_area, interleaved, dt=0.05):
+    m, px, py, fx, fy, vol, cover = nodes
+    out = s.grids(4, interleaved)
+    f(m, px, py, fx, fy, vol, s.dzdx, s.dzdy, s.hxx, s.hxy, s.hyy, j0=s.j0, i0=s.i0, dt=dt, g=9.81, dx=s.dx,
+      dy=s.dy, rho=1000.0, model=model, mu=0.35, xi=400.0, tau_y=800.0, eta=(0.0 if model == mpm.VOELLMY else 60.0),
+      n_hb=(0.45 if s.order == 1 else 1.6), curvature=curvature, out_vx=out[0], out_vy=out[1], out_dvx=out[2],
+      out_dvy=out[3], grid_area=cover if with_area else None)
+    return out
+
+
+@needs_numba
+@pytest.mark.parametrize("order", ORDERS)         # here: only a different seed stream and HB exponent
+@pytest.mark.parametrize("model", MODELS)
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("curvature", [False, True])
+@pytest.mark.parametrize("with_area", [False, True])
+def test_grid_update_matches_reference(seed, model, order, curvature, with_area):
+    s = State(100 * seed + order, order)
+    nodes = _node_state(s)
+    ref = _grid_update(mpm.grid_update_reference, s, nodes, model, curvature, with_area, False)
+    got = _grid_update(mpm.grid_update, s, nodes, model, curvature, with_area, True)
+    for name, a, b in zip(("vx", "vy", "dvx", "dvy"), got, ref):
+        assert close(a, b, 1e-11), name
+    m = nodes[0]
+    assert np.all(got[0][m == 0] == 0) and np.all(got[1][m == 0] == 0)
+
+
+def test_grid_update_area_default_is_full_cells():
+    """Without ``grid_area`` the rheology thickness is Σ w V / (dx dy), as with full cells passed."""
+    s = State(7, 2)
+    nodes = _node_state(s)
+    full = list(nodes)
+    full[6] = np.where(nodes[0] > 0, s.dx * s.dy, 0.0)
+    a = _grid_update(mpm.grid_update, s, nodes, mpm.VOELLMY, False, False, False)
+    b = _grid_update(mpm.grid_update, s, tuple(full), mpm.VOELLMY, False, True, False)
+    for x, y in zip(a, b):
+        assert close(x, y)
+
+
+def test_grid_update_resistance_never_reverses():
+    """The implicit resistance only scales the trial velocity by a factor in [0, 1]."""
+    s = State(11, 2)
+    nodes = _node_state(s)
+    free = _grid_update(mpm.grid_update, s, nodes, mpm.FRICTIONLESS, True, True, False)
+    for model in MODELS[1:]:
+        res = _grid_update(mpm.grid_update, s, nodes, model, True, True, False)
+        dot = res[0] * free[0] + res[1] * free[1]
+        assert np.all(dot >= -1e-12)
+        assert np.all(np.hypot(res[0], res[1]) <= np.hypot(free[0], free[1]) * (1 + 1e-12))
+
+
+@pytest.mark.parametrize("model", MODELS[2:])
+def test_resist_solves_the_implicit_equation(model):
+    """V_new + dt τ_b(V_new) / (ρ h_n) = V* − dt a0 for the rate-dependent part of each law."""
+    rng = np.random.default_rng(3)
+    dt, g, rho, xi, eta = 0.05, 9.81, 1000.0, 400.0, 60.0
+    for _ in range(200):
+        V, a0, hn = rng.uniform(0.0, 20.0), rng.uniform(0.0, 5.0), rng.uniform(0.01, 3.0)
+        n_hb = rng.uniform(0.2, 2.0)
+        Vn = mpm._resist(V, dt, a0, model, xi, eta, n_hb, rho, hn, g)
+        R = V - dt * a0
+        if R <= 0:
+            assert Vn == 0.0
+            continue
+        assert 0.0 <= Vn <= R
+        if model == mpm.VOELLMY:
+            lhs = Vn + dt * g * Vn * Vn / (xi * hn)
+        elif model == mpm.BINGHAM:
+            lhs = Vn + dt * 3.0 * eta * Vn / (rho * hn * hn)
+        else:
+            lhs = Vn + dt * eta * ((2 * n_hb + 1) * Vn / (n_hb * hn)) ** n_hb / (rho * hn)
+        assert math.isclose(lhs, R, rel_tol=1e-10, abs_tol=1e-12)
+
+
+# --- G2P -----------------------------------------------------------------------------------------------------
+
+def _g2p(f, s, nodes, *, dt, flip, k_act, k_pass, interleaved):
+    pos, vel, area = s.pos.copy(), s.vel.copy(), s.area.copy()
+    height, stress = np.empty(len(pos)), np.empty((len(pos), 3))
+    gv = s.grids(4, interleaved)
+    for a, b in zip(gv, nodes):
+        a[...] = b
+    f(pos, vel, s.volume, area, height, stress, s.dzdx, s.dzdy, *gv, gx0=s.gx0, gy0=s.gy0, dx=s.dx, dy=s.dy,
+      j0=s.j0, i0=s.i0, order=s.order, dt=dt, flip=flip, rho=1000.0, g=9.81, k_earth=0.8, k_act=k_act,
+      k_pass=k_pass)
+    return pos, vel, area, height, stress
+
+
+@needs_numba
+@pytest.mark.parametrize("order", ORDERS)
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("earth", ["constant", "savage_hutter"])
+@pytest.mark.parametrize("interleaved", [False, True])
+def test_g2p_matches_reference(seed, order, earth, interleaved):
+    s = State(seed, order)
+    rng = s.rng
+    shape = (s.ny, s.nx)
+    nodes = [rng.normal(0.0, 3.0, shape), rng.normal(0.0, 3.0, shape), rng.normal(0.0, 0.3, shape),
+             rng.normal(0.0, 0.3, shape)]
+    k_act, k_pass = savage_hutter_k(math.radians(35.0), math.radians(25.0)) if earth == "savage_hutter" else (-1.0, -1.0)
+    kw = dict(dt=rng.uniform(0.001, 0.05), flip=rng.uniform(0.0, 1.0), k_act=k_act, k_pass=k_pass)
+    ref = _g2p(mpm.g2p_reference, s, nodes, interleaved=False, **kw)
+    got = _g2p(mpm.g2p, s, nodes, interleaved=interleaved, **kw)
+    for name, a, b in zip(("position", "velocity", "area", "height", "stress"), got, ref):
+        assert close(a, b), name
+    if earth == "savage_hutter":   # both coefficients occur
+        K = -ref[4][:, 0] / (0.5 * 1000.0 * 9.81 * ref[3] ** 2)
+        assert np.any(K > 1.0) and np.any(K < 1.0)
+
+
+@pytest.mark.parametrize("order", ORDERS)
+def test_stress_reference_is_the_g2p_stress(order):
+    """With dt = 0, G2P keeps positions and areas and writes σ = −P I, P = ½ K ρ g cos²θ h², h = V/A: the
+    same as :func:`stress_reference` (used for the initial state)."""
+    s = State(21, order)
+    zeros = [np.zeros((s.ny, s.nx))] * 4
+    pos, vel, area, height, stress = _g2p(mpm.g2p, s, zeros, dt=0.0, flip=1.0, k_act=-1.0, k_pass=-1.0,
+                                          interleaved=True)
+    assert np.array_equal(pos, s.pos) and np.allclose(area, s.area, rtol=1e-15)
+    assert np.allclose(height, s.volume / s.area, rtol=1e-15)
+    ref = np.empty_like(stress)
+    mpm.stress_reference(s.pos, height, ref, s.dzdx, s.dzdy, gx0=s.gx0, gy0=s.gy0, dx=s.dx, dy=s.dy, j0=s.j0,
+                         i0=s.i0, order=order, rho=1000.0, g=9.81, k_earth=0.8)
+    assert close(stress, ref)
+    assert np.all(stress[:, 2] == 0.0) and np.array_equal(stress[:, 0], stress[:, 1])
+
+
+@pytest.mark.parametrize("order", ORDERS)
+def test_g2p_uniform_field_is_exact(order):
+    """A uniform nodal velocity and acceleration move every particle rigidly: v = v_old·flip + ..., x += dt
+    (v_new − Δv/2), J = 1 (the area does not change)."""
+    s = State(31, order)
+    vx, vy, ax, ay, dt = 2.0, -1.5, 0.4, 0.3, 0.02
+    nodes = [np.full((s.ny, s.nx), vx), np.full((s.ny, s.nx), vy), np.full((s.ny, s.nx), ax * dt),
+             np.full((s.ny, s.nx), ay * dt)]
+    pos, vel, area, _, _ = _g2p(mpm.g2p, s, nodes, dt=dt, flip=0.7, k_act=-1.0, k_pass=-1.0, interleaved=False)
+    assert np.allclose(pos[:, 0], s.pos[:, 0] + dt * (vx - 0.5 * ax * dt), rtol=0, atol=1e-12)
+    assert np.allclose(pos[:, 1], s.pos[:, 1] + dt * (vy - 0.5 * ay * dt), rtol=0, atol=1e-12)
+    assert np.allclose(vel[:, 0], 0.7 * (s.vel[:, 0] + ax * dt) + 0.3 * vx, rtol=1e-13)
+    assert np.allclose(area, s.area, rtol=1e-13)
