@@ -30,7 +30,7 @@ class TimeSection(Section):
 
 @dataclasses.dataclass
 class SolverSection(Section):
-    shape: str = key("linear", doc="shape functions: linear (the paper's) or quadratic (B-splines)", kind="str",
+    shape: str = key("quadratic", doc="shape functions: quadratic B-splines (default: smoother, see docs/validation.md) or linear (the paper's)", kind="str",
                      choices=("linear", "quadratic"))
     flip: float = key(0.95, doc="FLIP fraction of the PIC/FLIP velocity blend (0: PIC, 1: FLIP)", lo=0.0, hi=1.0)
     earth_pressure: str = key("constant", doc="constant K (rheology.k_earth) or savage_hutter (active/passive from phi and delta)",
@@ -38,7 +38,7 @@ class SolverSection(Section):
     k_earth: float = key(1.0, doc="earth-pressure coefficient K when constant", lo=0.0)
     phi: float = key(0.6108652381980153, doc="internal friction angle (Savage-Hutter K)", dim="angle", lo=0.0, hi=1.5707963267948966)
     delta: float = key(0.4363323129985824, doc="bed friction angle (Savage-Hutter K)", dim="angle", lo=0.0, hi=1.5707963267948966)
-    curvature: bool = key(False, doc="add the centrifugal term u.H.u to the basal normal stress", kind="bool")
+    curvature: bool = key(True, doc="add the centrifugal term u.H.u to the basal normal stress (keeps the speed through breaks in slope)", kind="bool")
     start: Path | None = key(None, doc="start from this particle file (.h5 of columns) instead of generating particles", kind="path")
     gravity: float = key(9.81, doc="gravity", dim="acceleration", lo=0.0)
 

@@ -115,6 +115,8 @@ class Solver:
         self.dt = 0.0
         self.box = None
         self._stats = None
+        # gravity-wave speed sqrt(K g h): the CFL condition uses the largest earth-pressure coefficient
+        self._g_wave = physics.g * max(1.0, physics.k_earth, physics.k_pass)
         if initial_stress:
             self._initial_stress()
 
@@ -157,7 +159,7 @@ class Solver:
         """Global CFL speed, extent and count ``[speed, -xmin, xmax, -ymin, ymax, count]`` (one max-reduction)."""
         if self._stats is None:
             self._stats = mpm.column_stats(self.p["position"], self.p["velocity"], self.p["mass"],
-                                           self.p["height"], self.phys.g)
+                                           self.p["height"], self._g_wave)
         st = self._stats
         loc = np.array([st[6], -st[7], st[8], -st[9], st[10], float(len(self.p))])
         return self.dec.allreduce(loc, "max")
@@ -283,7 +285,7 @@ class Solver:
         arr[new] = self.time
 
     def _row(self, gone_local):
-        st = mpm.column_stats(self.p["position"], self.p["velocity"], self.p["mass"], self.p["height"], self.phys.g)
+        st = mpm.column_stats(self.p["position"], self.p["velocity"], self.p["mass"], self.p["height"], self._g_wave)
         self._stats = st  # the next step's CFL speed and extent come from the same pass
         bad = st[4] + (1.0 if not math.isfinite(gone_local) else 0.0)
         sums = self.dec.allreduce(np.array([st[0], st[1], 0.0 if bad else gone_local, bad, st[2], st[3]]), "sum")

@@ -1,0 +1,55 @@
+"""The child process of ``dampm kratos-run``: runs one deck in KRATOS.
+
+``python -m dampm_kratos.kratos.driver DECK [--end-time T]`` changes into the deck folder, reads
+``ProjectParameters.json`` (``--end-time`` replaces ``problem_data.end_time``) and runs
+:class:`~KratosMultiphysics.MPMApplication.mpm_analysis.MpmAnalysis`. Instead of KRATOS's two lines per
+step it prints one ``dampm step <n> time <t> points <count>`` line per step (flushed, so that the parent
+knows the step and time of a crash from the log), and ``dampm finished`` at the end. The parent
+(:mod:`.runner`) sends stdout and stderr to ``DECK/run/kratos.log``.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+import traceback
+from pathlib import Path
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m dampm_kratos.kratos.driver")
+    ap.add_argument("deck")
+    ap.add_argument("--end-time", type=float)
+    a = ap.parse_args(argv)
+    deck = Path(a.deck).resolve()
+    os.chdir(deck)
+    (deck / "run").mkdir(exist_ok=True)
+    print(f"dampm driver: deck {deck}, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')}", flush=True)
+    import KratosMultiphysics as KM
+    from KratosMultiphysics.MPMApplication.mpm_analysis import MpmAnalysis
+
+    params = KM.Parameters((deck / "ProjectParameters.json").read_text())
+    if a.end_time is not None:
+        params["problem_data"]["end_time"].SetDouble(a.end_time)
+    end_time = params["problem_data"]["end_time"].GetDouble()
+
+    class Analysis(MpmAnalysis):
+        def PrintAnalysisStageProgressInformation(self):
+            mp = self._GetSolver().GetComputingModelPart()
+            pi = mp.ProcessInfo
+            print(f"dampm step {pi[KM.STEP]} time {pi[KM.TIME]:.9g} points {mp.NumberOfElements()}", flush=True)
+
+    t0 = time.perf_counter()
+    try:
+        Analysis(KM.Model(), params).Run()
+    except Exception:  # a Python-level failure: the traceback goes to the log, the exit code says failed
+        traceback.print_exc()
+        sys.stdout.flush()
+        return 1
+    print(f"dampm finished end_time {end_time:.9g} wall {time.perf_counter() - t0:.3f}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

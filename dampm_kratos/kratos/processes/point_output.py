@@ -1,0 +1,186 @@
+"""KRATOS process: ParaView output of the material points, point and mass accounting, barrier crossings.
+
+- ``run/start_state.npy``: id, position (map), velocity, mass, volume of every point as read back from
+  KRATOS right after the start-up (after :mod:`.set_material_point_state`).
+- ``run/points/points_<step>.vtu`` every ``output_interval`` seconds and at the end, with ``points.pvd``
+  (the series with its times, for ParaView). Map coordinates; point data: id, velocity, speed,
+  displacement (from the start), mass, volume, stress (xx, yy, zz, xy, yz, xz), material.
+- Points that leave the grid are deleted by KRATOS at the start of the next step; this process books
+  their ids, mass and where they were last seen (``top``, ``side`` or ``bottom`` of the grid).
+- A point *crosses the barrier* when it is found inside a solid barrier cell (an element whose 8
+  nodes are all fixed barrier nodes), checked every ``check_every`` steps (chosen by the deck so that a
+  point moves less than half a cell between checks).
+- ``run/points_summary.json`` at the end.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .common import KM, MPM, PointTracker, gauss, load_grid, params_dict
+
+
+def Factory(settings, model):
+    if not isinstance(settings, KM.Parameters):
+        raise Exception("expected a Parameters object")
+    return PointOutputProcess(model, settings["Parameters"])
+
+
+class PointOutputProcess(KM.Process):
+    def __init__(self, model, settings):
+        super().__init__()
+        settings.ValidateAndAssignDefaults(KM.Parameters("""{
+            "model_part_name": "MPM_Material",
+            "deck_folder": ".",
+            "output_folder": "run/points",
+            "output_interval": 0.1,
+            "check_every": 1,
+            "solid_elements_file": "state/barrier_solid_elements.npy",
+            "summary_file": "run/points_summary.json",
+            "start_state_file": "run/start_state.npy"
+        }"""))
+        p = params_dict(settings)
+        self.model = model
+        self.p = p
+        self.deck = Path(p["deck_folder"])
+        self.folder = Path(p["output_folder"])
+        self.interval = float(p["output_interval"])
+        self.check_every = max(1, int(p["check_every"]))
+        self.series = []
+
+    # --- start ---------------------------------------------------------------------------------
+    def ExecuteBeforeSolutionLoop(self):
+        self.mp = self.model[self.p["model_part_name"]]
+        self.grid = load_grid(self.deck)
+        self.state = np.load(self.deck / "state" / "points.npy")
+        self.origin = np.array([self.grid.origin[0], self.grid.origin[1], 0.0])
+        solid = np.load(self.deck / self.p["solid_elements_file"])
+        self.solid = np.zeros(self.grid.n_elements, bool)
+        self.solid[solid - 1] = True
+        self.tracker = PointTracker(self.mp)
+        rows = self.tracker.rows
+        pos = gauss(self.mp, MPM.MP_COORD).reshape(-1, 3)
+        vel = gauss(self.mp, MPM.MP_VELOCITY).reshape(-1, 3)
+        mass = gauss(self.mp, MPM.MP_MASS).reshape(-1)
+        vol = gauss(self.mp, MPM.MP_VOLUME).reshape(-1)
+        start = np.zeros(len(rows), dtype=[("id", "i8"), ("position", "f8", 3), ("velocity", "f8", 3),
+                                          ("mass", "f8"), ("volume", "f8")])
+        start["id"] = self.state["id"][rows]
+        start["position"] = pos + self.origin
+        start["velocity"] = vel
+        start["mass"] = mass
+        start["volume"] = vol
+        Path(self.p["start_state_file"]).parent.mkdir(parents=True, exist_ok=True)
+        np.save(self.p["start_state_file"], start)
+        self.start_pos = pos.copy()
+        self.mass_start = float(mass.sum())
+        self.points_start = int(len(rows))
+        self.prev_rows = rows.copy()
+        self.prev_pos = pos
+        self.lost = []  # (row, time, where)
+        self.crossed = np.zeros(len(self.state), bool)
+        self.max_speed = float(np.linalg.norm(vel, axis=1).max()) if len(vel) else 0.0
+        self.next_output = self.interval
+        self.folder.mkdir(parents=True, exist_ok=True)
+        for old in self.folder.glob("points_*.vtu"):
+            old.unlink()
+        self._write(0.0, 0, rows, pos, vel, mass, vol, None)
+
+    # --- every step ----------------------------------------------------------------------------
+    def ExecuteFinalizeSolutionStep(self):
+        pi = self.mp.ProcessInfo
+        step, time = pi[KM.STEP], pi[KM.TIME]
+        rows = self.tracker.update()
+        if len(rows) != len(self.prev_rows):
+            gone = ~np.isin(self.prev_rows, rows)
+            for r, x in zip(self.prev_rows[gone], self.prev_pos[gone]):
+                self.lost.append((int(r), float(time), self._where(x)))
+        pos = gauss(self.mp, MPM.MP_COORD).reshape(-1, 3)
+        if step % self.check_every == 0 and self.solid.any():
+            ok, el, _, _, _ = self.grid.locate(pos)
+            inside = ok & self.solid[np.maximum(el, 0)]
+            if inside.any():
+                self.crossed[rows[inside]] = True
+        self.prev_rows = rows.copy()
+        self.prev_pos = pos
+        if time >= self.next_output - 1e-12:
+            self._output(time, step, rows, pos)
+            while self.next_output <= time + 1e-12:
+                self.next_output += self.interval
+
+    def _where(self, x):
+        g = self.grid
+        zb = g.ground_at(x[0], x[1])
+        x0, y0, x1, y1 = g.bounds_local
+        tol = 0.5 * g.h
+        if x[2] >= zb + g.height - 0.5 * g.dz:
+            return "top"
+        if x[0] <= x0 + tol or x[0] >= x1 - tol or x[1] <= y0 + tol or x[1] >= y1 - tol:
+            return "side"
+        if x[2] <= zb + 0.5 * g.dz:
+            return "bottom"
+        return "inside"
+
+    def _output(self, time, step, rows, pos):
+        vel = gauss(self.mp, MPM.MP_VELOCITY).reshape(-1, 3)
+        mass = gauss(self.mp, MPM.MP_MASS).reshape(-1)
+        vol = gauss(self.mp, MPM.MP_VOLUME).reshape(-1)
+        stress = gauss(self.mp, MPM.MP_CAUCHY_STRESS_VECTOR).reshape(-1, 6)
+        if len(vel):
+            self.max_speed = max(self.max_speed, float(np.linalg.norm(vel, axis=1).max()))
+        self._write(time, step, rows, pos, vel, mass, vol, stress)
+
+    def _write(self, time, step, rows, pos, vel, mass, vol, stress):
+        import meshio
+        n = len(rows)
+        disp = pos - self.start_pos[rows] if n else np.zeros((0, 3))
+        data = {"id": self.state["id"][rows].astype(np.float64), "velocity": vel, "speed": np.linalg.norm(vel, axis=1),
+                "displacement": disp, "mass": mass, "volume": vol,
+                "stress": stress if stress is not None else np.zeros((n, 6)),
+                "material": self.state["material"][rows].astype(np.float64)}
+        name = f"points_{step:07d}.vtu"
+        mesh = meshio.Mesh(pos + self.origin, [("vertex", np.arange(n).reshape(-1, 1))], point_data=data)
+        meshio.write(self.folder / name, mesh, file_format="vtu", binary=True)
+        self.series.append((float(time), name))
+        self._write_pvd()
+
+    def _write_pvd(self):
+        lines = ['<?xml version="1.0"?>', '<VTKFile type="Collection" version="0.1">', "  <Collection>"]
+        lines += [f'    <DataSet timestep="{t:.9g}" part="0" file="{f}"/>' for t, f in self.series]
+        lines += ["  </Collection>", "</VTKFile>", ""]
+        (self.folder / "points.pvd").write_text("\n".join(lines))
+
+    # --- end -----------------------------------------------------------------------------------
+    def ExecuteFinalize(self):
+        if not hasattr(self, "mp"):
+            return
+        pi = self.mp.ProcessInfo
+        rows = self.tracker.update()
+        pos = gauss(self.mp, MPM.MP_COORD).reshape(-1, 3)
+        if not self.series or self.series[-1][1] != f"points_{pi[KM.STEP]:07d}.vtu":
+            self._output(pi[KM.TIME], pi[KM.STEP], rows, pos)
+        mass = gauss(self.mp, MPM.MP_MASS).reshape(-1)
+        ok, _, _, _, _ = self.grid.locate(pos)
+        # points outside the grid now are deleted at the next step's search: count them as lost
+        pending = [(int(r), float(pi[KM.TIME]), self._where(x)) for r, x in zip(rows[~ok], pos[~ok])]
+        lost = self.lost + pending
+        lost_rows = np.array([r for r, _, _ in lost], dtype=np.int64)
+        mass_lost = float(self.state["mass"][lost_rows].sum()) if len(lost_rows) else 0.0
+        mass_end = float(mass[ok].sum())
+        where = {}
+        for _, _, w in lost:
+            where[w] = where.get(w, 0) + 1
+        crossed = np.flatnonzero(self.crossed)
+        out = {"end_time": float(pi[KM.TIME]), "steps": int(pi[KM.STEP]),
+               "points_start": self.points_start, "points_end": int(ok.sum()),
+               "mass_start": self.mass_start, "mass_end": mass_end,
+               "points_lost": int(len(lost)), "mass_lost": mass_lost, "lost_where": where,
+               "lost_ids": self.state["id"][lost_rows][:1000].tolist(),
+               "mass_balance_error": abs(mass_end + mass_lost - self.mass_start) / self.mass_start if self.mass_start else 0.0,
+               "points_crossing_barrier": int(len(crossed)),
+               "crossing_ids": self.state["id"][crossed][:1000].tolist(),
+               "check_every": self.check_every, "max_speed_sampled": self.max_speed,
+               "series": str(self.folder / "points.pvd"), "outputs": len(self.series)}
+        Path(self.p["summary_file"]).write_text(json.dumps(out, indent=1))

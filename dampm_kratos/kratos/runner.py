@@ -1,0 +1,250 @@
+"""Run a deck in KRATOS in a child process, watch it, and summarise the results.
+
+:func:`run_deck` starts ``python -m dampm_kratos.kratos.driver DECK`` with ``OMP_NUM_THREADS`` (default 1:
+on a shared machine more threads are often slower), sends its output to ``DECK/run/kratos.log``, reports
+progress from the log's ``dampm step`` lines, and on a crash (a Python error or a C++ abort that kills
+the process) raises :class:`KratosRunError` with the step, the time and the last lines of the log. At
+the end it merges the processes' summaries into ``DECK/run/summary.json`` and plots the impact force
+(``DECK/run/force.png``).
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import DampmError, InputError
+
+STEP_LINE = re.compile(rb"dampm step (\d+) time (\S+) points (\d+)")
+
+
+class KratosRunError(DampmError):
+    """KRATOS stopped before the end of the run."""
+
+
+def read_manifest(deck) -> dict:
+    deck = Path(deck)
+    m = deck / "manifest.json"
+    if not deck.is_dir() or not m.exists():
+        raise InputError("not a KRATOS deck (no manifest.json)", file=deck,
+                         fix="write one with dampm kratos-deck PARTICLES3D --dtm DTM --barrier B -o DECK/")
+    try:
+        man = json.loads(m.read_text())
+    except json.JSONDecodeError as exc:
+        raise InputError(f"manifest.json is not valid JSON ({exc})", file=m, fix="write the deck again") from None
+    if man.get("kind") != "kratos-deck":
+        raise InputError(f"not a KRATOS deck manifest (kind {man.get('kind')!r})", file=m)
+    for f in ("ProjectParameters.json", "body.mdpa", "grid.mdpa", "materials.json", "state/points.npy"):
+        if not (deck / f).exists():
+            raise InputError(f"the deck lacks {f}", file=deck, fix="write the deck again with dampm kratos-deck")
+    return man
+
+
+def _tail(path: Path, nbytes: int = 65536) -> bytes:
+    try:
+        with open(path, "rb") as fh:
+            fh.seek(0, 2)
+            size = fh.tell()
+            fh.seek(max(0, size - nbytes))
+            return fh.read()
+    except OSError:
+        return b""
+
+
+def _last_step(path: Path):
+    m = None
+    for m in STEP_LINE.finditer(_tail(path)):
+        pass
+    if m is None:
+        return None
+    return int(m.group(1)), float(m.group(2)), int(m.group(3))
+
+
+def _describe_rc(rc: int) -> str:
+    if rc < 0:
+        try:
+            return f"killed by signal {signal.Signals(-rc).name}"
+        except ValueError:
+            return f"killed by signal {-rc}"
+    return f"exit code {rc}"
+
+
+def run_deck(deck, end_time: float | None = None, *, threads: int | None = None, progress=None,
+             timeout: float | None = None, plot: bool = True) -> dict:
+    """Run a deck in KRATOS (child process) and return the run summary.
+
+    Parameters
+    ----------
+    deck : path
+        A folder written by :func:`~dampm_kratos.kratos.deck.write_deck`.
+    end_time : float, optional, s
+        Replaces the deck's end time.
+    threads : int, optional
+        OpenMP threads of KRATOS (default: ``OMP_NUM_THREADS`` of this process, else 1).
+    progress : callable(str), optional
+        Receives a progress line about every 2 s.
+    timeout : float, optional, s
+        Kill the run after this wall time.
+    plot : bool
+        Write ``run/force.png``.
+
+    Returns
+    -------
+    dict
+        ``run/summary.json``: end_time, steps, points_start, points_end, points_lost, mass_start,
+        mass_end, mass_lost, points_crossing_barrier, peak_force [N] (stress-based, on the barrier),
+        peak_force_time, peak_force_momentum [N], wall_time, threads, files...
+    """
+    from .compat import import_kratos, versions
+    import_kratos()  # a clear error here instead of a traceback in the child's log
+    deck = Path(deck).resolve()
+    man = read_manifest(deck)
+    if end_time is not None and not (end_time > 0):
+        raise InputError(f"end time must be > 0, got {end_time}", field="--end-time")
+    t_end = float(end_time if end_time is not None else man["time"]["end_time"])
+    say = progress or (lambda m: None)
+    run = deck / "run"
+    if run.exists():
+        import shutil
+        shutil.rmtree(run)
+    run.mkdir()
+    log = run / "kratos.log"
+    env = dict(os.environ)
+    nthreads = int(threads) if threads else int(env.get("OMP_NUM_THREADS") or 1)
+    env["OMP_NUM_THREADS"] = str(nthreads)
+    import dampm_kratos
+    pkg_root = str(Path(dampm_kratos.__file__).resolve().parent.parent)
+    env["PYTHONPATH"] = pkg_root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    cmd = [sys.executable, "-m", "dampm_kratos.kratos.driver", str(deck)]
+    if end_time is not None:
+        cmd += ["--end-time", repr(float(end_time))]
+    steps_total = int(np.ceil(t_end / man["time"]["time_step"] - 1e-9))
+    say(f"KRATOS: {man['totals']['count']} points, {man['grid']['elements']} cells, {steps_total} steps of "
+        f"{man['time']['time_step']:g} s to t = {t_end:g} s on {nthreads} thread(s); log {log}")
+    t0 = time.perf_counter()
+    with open(log, "wb") as fh:
+        proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, cwd=deck, env=env)
+        last_report = t0
+        try:
+            while True:
+                try:
+                    rc = proc.wait(timeout=0.5)
+                    break
+                except subprocess.TimeoutExpired:
+                    pass
+                now = time.perf_counter()
+                if timeout is not None and now - t0 > timeout:
+                    proc.kill()
+                    proc.wait()
+                    rc = None
+                    break
+                if now - last_report >= 2.0:
+                    last_report = now
+                    ls = _last_step(log)
+                    if ls:
+                        step, t, npts = ls
+                        frac = t / t_end if t_end else 0.0
+                        eta = (now - t0) * (1 - frac) / frac if frac > 0 else float("nan")
+                        say(f"  step {step}/{steps_total}  t = {t:.4g} s  ({100 * frac:.0f} %)  points {npts}  "
+                            f"elapsed {now - t0:.0f} s, about {eta:.0f} s left")
+        except KeyboardInterrupt:
+            proc.kill()
+            proc.wait()
+            raise
+    wall = time.perf_counter() - t0
+    if rc != 0:
+        ls = _last_step(log)
+        where = (f"at step {ls[0]}, t = {ls[1]:.6g} s of {t_end:g} s ({ls[2]} points)" if ls
+                 else "before the first step (while reading or setting up the deck)")
+        tail = _tail(log, 4096).decode(errors="replace").strip().splitlines()[-15:]
+        why = "timed out after %.0f s" % wall if rc is None else _describe_rc(rc)
+        raise KratosRunError(f"KRATOS stopped {where}: {why}. Last lines of {log}:\n    " + "\n    ".join(tail))
+    summary = summarize_run(deck, man, t_end, wall, nthreads)
+    summary["kratos"] = versions()
+    if plot:
+        try:
+            summary["files"]["force_png"] = str(plot_force(deck))
+        except Exception as exc:  # a missing plot must not lose the run
+            summary["plot_error"] = str(exc)
+    from ..io.atomic import write_text
+    write_text(run / "summary.json", json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def summarize_run(deck: Path, man: dict, t_end: float, wall: float, threads: int) -> dict:
+    """Merge ``run/points_summary.json`` and ``run/force_summary.json`` into the run summary."""
+    run = deck / "run"
+    try:
+        pts = json.loads((run / "points_summary.json").read_text())
+        frc = json.loads((run / "force_summary.json").read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise KratosRunError(f"KRATOS ended but its summaries are missing or damaged ({exc}); see {run / 'kratos.log'}") from None
+    bs = frc.get("barrier_stress", {})
+    bm = frc.get("barrier_momentum", {})
+    s = {
+        "end_time": pts["end_time"], "requested_end_time": t_end, "steps": pts["steps"],
+        "time_step": man["time"]["time_step"],
+        "points_start": pts["points_start"], "points_end": pts["points_end"], "points_lost": pts["points_lost"],
+        "lost_where": pts["lost_where"],
+        "mass_start": pts["mass_start"], "mass_end": pts["mass_end"], "mass_lost": pts["mass_lost"],
+        "mass_balance_error": pts["mass_balance_error"],
+        "points_crossing_barrier": pts["points_crossing_barrier"],
+        "peak_force": bs.get("peak_smoothed"), "peak_force_time": bs.get("peak_smoothed_time"),
+        "peak_force_raw": bs.get("peak"),
+        "peak_force_momentum": bm.get("peak_smoothed"), "peak_force_momentum_time": bm.get("peak_smoothed_time"),
+        "impulse_stress": bs.get("impulse"), "impulse_momentum": bm.get("impulse"),
+        "force_smoothing_samples": frc.get("smoothing_samples"),
+        "wall_time": wall, "threads": threads,
+        "seconds_per_step": wall / max(pts["steps"], 1),
+        "files": {"log": str(run / "kratos.log"), "force_csv": str(run / "force.csv"), "points_series": pts["series"],
+                  "start_state": str(run / "start_state.npy")},
+        "force": frc, "points": {k: pts[k] for k in ("lost_ids", "crossing_ids", "check_every", "max_speed_sampled", "outputs")},
+    }
+    return s
+
+
+def read_force(deck) -> dict:
+    """``run/force.csv`` as a dict of columns."""
+    path = Path(deck) / "run" / "force.csv"
+    with open(path) as fh:
+        head = fh.readline().strip().split(",")
+    a = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    return {h: a[:, i] for i, h in enumerate(head)}
+
+
+def plot_force(deck) -> Path:
+    """Impact force against time (stress- and momentum-based, smoothed as in the summary)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from .forces import smooth
+    deck = Path(deck)
+    f = read_force(deck)
+    frc = json.loads((deck / "run" / "force_summary.json").read_text())
+    w = int(frc.get("smoothing_samples") or 1)
+    t = f["time"]
+    fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    for q, style, label in (("barrier_stress", "-", "stress-based"), ("barrier_momentum", "--", "momentum-based")):
+        F = np.column_stack([f[f"{q}_{c}"] for c in "xyz"])
+        Fs = smooth(F, w)
+        axes[0].plot(t, np.linalg.norm(Fs[:, :2], axis=1) / 1e3, style, label=label)
+        axes[1].plot(t, Fs[:, 2] / 1e3, style, label=label)
+    axes[0].set_ylabel("horizontal force [kN]")
+    axes[1].set_ylabel("vertical force [kN]")
+    axes[1].set_xlabel("time [s]")
+    axes[0].legend()
+    axes[0].set_title(f"force on the barrier ({w}-step moving average)")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    out = deck / "run" / "force.png"
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out
