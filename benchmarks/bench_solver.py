@@ -1,0 +1,163 @@
+#!/usr/bin/env python
+"""DAMPM solver speed: particle-steps per second per core on the avaAlr terrain (Voellmy, full physics).
+
+Configurations (each in a fresh process, ``NUMBA_NUM_THREADS=1``):
+
+- N = 10^5 and 10^6 particles, linear and quadratic B-spline shape functions, one rank;
+- the same on 2 ranks (``mpiexec -n 2``): speed-up against one rank;
+- the active-region claim: the same flow on the full DTM and on a DTM cropped to half its area around
+  the flow — the cost per step must not follow the DTM size.
+
+A run starts from the release (Algorithm 1), takes ``--warm`` untimed steps (JIT cache, first touch,
+the flow gets going), then times ``Solver.advance`` for ``--seconds`` of wall time. Memory per particle
+is (peak RSS − RSS before the particles) / N.
+
+Needs ``../shared/data/avaAlr``. Usage::
+
+    .venv/bin/python benchmarks/bench_solver.py [--quick]
+
+Writes ``benchmarks/results/solver.json`` and the section "DAMPM solver" of ``benchmarks/RESULTS.md``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+CASE = ROOT / "cases" / "alr_runout" / "case.toml"
+DATA = ROOT.parent / "shared" / "data" / "avaAlr" / "avaAlr.tif"
+
+
+def worker(n, shape, seconds, warm, bbox):
+    from dampm_kratos.config.run import RunCase
+    from dampm_kratos.dampm.rheology import Physics
+    from dampm_kratos.dampm.run import _initial_particles
+    from dampm_kratos.dampm.solver import Solver
+    from dampm_kratos.parallel.decomposition import make_decomposition
+    dec = make_decomposition()
+    over = [f"particles.n={n}", f'solver.shape="{shape}"']
+    if bbox:
+        over.append(f"terrain.bbox={bbox}")
+    case = RunCase.load(CASE, over)
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    terrain, parts, _, rho = _initial_particles(case, dec.rank)
+    sol = Solver(terrain, parts, Physics.from_case(case, rho), dec)
+    for _ in range(warm):
+        sol.advance()
+    dec.barrier()
+    t0 = time.perf_counter()
+    steps = 0
+    while True:
+        sol.advance()
+        steps += 1
+        el = dec.allreduce(time.perf_counter() - t0, "max")
+        if el >= seconds:
+            break
+    n_now = dec.allreduce(len(sol.p), "sum")
+    rss = dec.allreduce(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0, "sum")
+    if dec.rank == 0:
+        print(json.dumps({"n": n_now, "shape": shape, "ranks": dec.size, "steps": steps, "seconds": el,
+                          "ms_per_step": 1e3 * el / steps, "particle_steps_per_s": n_now * steps / el,
+                          "bytes_per_particle": rss * 1024 / n_now, "dtm": list(terrain.shape),
+                          "active_box": list(sol.box), "time": sol.time}))
+
+
+def run(cfg, args):
+    env = dict(os.environ, NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+    cmd = [sys.executable, __file__, "--worker", str(cfg["n"]), cfg["shape"], str(args.seconds), str(args.warm),
+           cfg.get("bbox", "")]
+    if cfg.get("ranks", 1) > 1:
+        cmd = [str(Path(sys.executable).parent / "mpiexec"), "-n", str(cfg["ranks"])] + cmd
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1800)
+    if out.returncode:
+        raise RuntimeError(out.stderr[-2000:])
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--worker", nargs=5, help=argparse.SUPPRESS)
+    ap.add_argument("--quick", action="store_true", help="10^5 particles only, short runs")
+    ap.add_argument("--seconds", type=float, default=8.0, help="timed wall seconds per configuration")
+    ap.add_argument("--warm", type=int, default=30, help="untimed steps first")
+    a = ap.parse_args()
+    if a.worker:
+        n, shape, sec, warm, bbox = a.worker
+        worker(int(float(n)), shape, float(sec), int(warm), bbox or None)
+        return
+    if not DATA.exists():
+        print(f"bench_solver: needs {DATA} (../shared/data); skipped", file=sys.stderr)
+        return
+    if a.quick:
+        a.seconds = 3.0
+    sizes = [100_000] if a.quick else [100_000, 1_000_000]
+    results = []
+    for n in sizes:
+        for shape in ("linear", "quadratic"):
+            for ranks in (1, 2):
+                r = run({"n": n, "shape": shape, "ranks": ranks}, a)
+                results.append(r)
+                print(f"N={r['n']:>8} {shape:9} ranks={ranks}: {r['particle_steps_per_s']:.3g} particle-steps/s, "
+                      f"{r['ms_per_step']:.2f} ms/step, {r['bytes_per_particle']:.0f} B/particle", flush=True)
+    # active region: the full DTM against a crop of half its area around the flow (same flow, same steps)
+    crop = "[255400.0, 378600.0, 256700.0, 381880.0]"
+    dtm = []
+    for bbox in ("", crop):
+        r = run({"n": 100_000, "shape": "quadratic", "ranks": 1, "bbox": bbox}, a)
+        r["bbox"] = bbox or "full"
+        dtm.append(r)
+        print(f"DTM {r['dtm']}: {r['ms_per_step']:.2f} ms/step", flush=True)
+    out = {"machine": {"cpu": _cpu(), "python": platform.python_version(), "date": time.strftime("%Y-%m-%dT%H:%M:%S%z")},
+           "runs": results, "dtm_size": dtm}
+    (HERE / "results").mkdir(exist_ok=True)
+    name = "solver_quick.json" if a.quick else "solver.json"
+    (HERE / "results" / name).write_text(json.dumps(out, indent=1))
+    if not a.quick:
+        _results_md(out)
+
+
+def _cpu():
+    try:
+        return re.search(r"model name\s*:\s*(.*)", Path("/proc/cpuinfo").read_text()).group(1)
+    except Exception:
+        return platform.processor()
+
+
+def _results_md(out):
+    lines = ["## DAMPM solver", "",
+             "Particle-steps per second on the avaAlr terrain (5 m DTM, 417 x 915 nodes), release polygon, Voellmy "
+             "(mu 0.155, xi 4000 m/s2), curvature term on, CFL 0.4; each configuration a fresh process, "
+             f"{out['runs'][0]['seconds']:.0f} s timed after 30 untimed steps, one thread per rank. "
+             f"Machine: {out['machine']['cpu']}, 2 cores; {out['machine']['date']}. "
+             "Reproduce: `.venv/bin/python benchmarks/bench_solver.py`.", "",
+             "| N | shape | ranks | particle-steps/s | ms/step | speed-up | bytes/particle (peak RSS) |",
+             "|---:|---|---:|---:|---:|---:|---:|"]
+    base = {}
+    for r in out["runs"]:
+        key = (r["n"] // 1000, r["shape"])
+        if r["ranks"] == 1:
+            base[key] = r["particle_steps_per_s"]
+        sp = r["particle_steps_per_s"] / base[key] if key in base else float("nan")
+        lines.append(f"| {r['n']:,} | {r['shape']} | {r['ranks']} | {r['particle_steps_per_s']:.3g} | "
+                     f"{r['ms_per_step']:.2f} | {sp:.2f} | {r['bytes_per_particle']:.0f} |")
+    d = out["dtm_size"]
+    lines += ["", f"Active region: the same flow on the full DTM ({d[0]['dtm'][1]} x {d[0]['dtm'][0]} nodes) costs "
+              f"{d[0]['ms_per_step']:.2f} ms/step, on a crop of about half its area ({d[1]['dtm'][1]} x {d[1]['dtm'][0]}) "
+              f"{d[1]['ms_per_step']:.2f} ms/step (ratio {d[0]['ms_per_step'] / d[1]['ms_per_step']:.2f}).", ""]
+    path = HERE / "RESULTS.md"
+    text = path.read_text() if path.exists() else "# Benchmark results\n\n"
+    text = re.sub(r"## DAMPM solver\n.*?(?=\n## |\Z)", "", text, flags=re.S).rstrip() + "\n\n" + "\n".join(lines)
+    path.write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()
