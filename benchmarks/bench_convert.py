@@ -140,7 +140,8 @@ def worker(args) -> None:
         digest = _datasets_hash(out) if not args.no_hash else None
         out.unlink()
         stages = {s: max(r["timings"][s] for r in per_rank) for s in STAGES}
-        print(json.dumps({"total": total, **stages, "points": rep["points"], "columns": rep["columns_converted"],
+        print(json.dumps({"total": total, **stages, "cpu_s": sum(r["cpu_s"] for r in per_rank),
+                          "points": rep["points"], "columns": rep["columns_converted"],
                           "ranks": dec.size, "file_bytes": size, "hash": digest, "per_rank": per_rank,
                           "errors": rep["errors"], "numba_threads": int(numba.config.NUMBA_NUM_THREADS)}))
 
@@ -228,7 +229,7 @@ def run_worker(ranks, dest, regime, args, columns) -> dict:
 
 
 def summarise(runs):
-    keys = ["total"] + STAGES
+    keys = ["total"] + STAGES + ["cpu_s"]
     s = {k: statistics.median(r[k] for r in runs) for k in keys}
     s["min_total"] = min(r["total"] for r in runs)
     s["max_total"] = max(r["total"] for r in runs)
@@ -257,14 +258,15 @@ def markdown(res) -> str:
          f"- date: {m['date']}; reproduce: `{res['command']}`",
          f"- output: {res['file_bytes'] / 1e9:.2f} GB HDF5 (128 B/point; acceleration and material as fill values), "
          f"{156 * 1e7 / 1e9:.2f} GB of arrays in memory", ""]
-    L.append("| ranks | destination | memory | read | convert | checks | write | **total** | min–max total | ns / point | speed-up vs 1 rank | load avg before |")
-    L.append("|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    L.append("| ranks | destination | memory | read | convert | checks | write | **total** | min–max total | ns / point | CPU s (all ranks) | speed-up vs 1 rank | load avg before |")
+    L.append("|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for key, s in res["configs"].items():
         ranks, dest, regime = key.split("/")
         sp = res["speedup"].get(f"{dest}/{regime}") if ranks != "1" else None
         L.append(f"| {ranks} | {dest} | {regime} | {fmt(s['read'])} | {fmt(s['convert'])} | {fmt(s['checks'])} | "
                  f"{fmt(s['write'])} | **{fmt(s['total'])}** | {fmt(s['min_total'])}–{fmt(s['max_total'])} | "
-                 f"{s['ns_per_point']:.0f} | {'' if sp is None else f'{sp:.2f}'} | {s['max_loadavg_before']:.2f} |")
+                 f"{s['ns_per_point']:.0f} | {s['cpu_s']:.3f} | {'' if sp is None else f'{sp:.2f}'} | "
+                 f"{s['max_loadavg_before']:.2f} |")
     L.append("")
     one = {k: v for k, v in res["configs"].items() if k.startswith("1/")}
     best = min(one.values(), key=lambda s: s["total"]) if one else None

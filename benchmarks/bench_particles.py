@@ -116,6 +116,7 @@ def _run_once(n: int, shm_dir: Path, disk_dir: Path, tag: str) -> dict:
     c0 = time.process_time()
     w0 = time.perf_counter()
     parts, report = generate_columns(terrain, zone, case.particles, case.check)
+    gen_cpu, gen_wall = time.process_time() - c0, time.perf_counter() - w0
     attrs = {"crs": terrain.crs, "config": case.resolved(), "config_hash": case.hash(),
              "overrides": case.overrides, "report": report, "density": case.particles.density,
              "terrain_path": "generated"}
@@ -136,7 +137,8 @@ def _run_once(n: int, shm_dir: Path, disk_dir: Path, tag: str) -> dict:
     return {"count": len(parts), "spacing": report["spacing"], "boundary": report["boundary_particles"],
             "setup": setup, **{s: t[s] for s in STAGES}, "write_shm": t["write_shm"], "write_disk": t["write_disk"],
             "generate": gen, "total_shm": gen + t["write_shm"], "total_disk": gen + t["write_disk"],
-            "wall_all": wall, "cpu_all": cpu, "nbytes": parts.nbytes, "file_bytes": sizes["shm"],
+            "wall_all": wall, "cpu_all": cpu, "generate_cpu": gen_cpu, "generate_wall": gen_wall,
+            "nbytes": parts.nbytes, "file_bytes": sizes["shm"],
             "errors": {k: float(v) for k, v in report["errors"].items()}, "_parts": parts}
 
 
@@ -264,12 +266,22 @@ def run_worker(n, config, args) -> dict:
         cmd += ["--prime"]
     else:
         time.sleep(args.settle)  # let the memory freed by the previous worker go back to the host
-    load = os.getloadavg()[0]
-    out = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=str(ROOT))
-    if out.returncode != 0:
-        raise RuntimeError(f"worker N={n} ({config}) failed:\n{out.stderr[-4000:]}")
-    res = json.loads(out.stdout.strip().splitlines()[-1])
-    res["loadavg_1min_before"] = load  # > ~0.5 on an otherwise idle machine: something else was running
+    for attempt in range(1, 4):
+        load = os.getloadavg()[0]
+        out = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=str(ROOT))
+        if out.returncode != 0:
+            raise RuntimeError(f"worker N={n} ({config}) failed:\n{out.stderr[-4000:]}")
+        res = json.loads(out.stdout.strip().splitlines()[-1])
+        res["loadavg_1min_before"] = load  # > ~0.5 on an otherwise idle machine: something else was running
+        res["attempt"] = attempt
+        # the generation is pure CPU work on one core: CPU time well below wall time means the core was
+        # shared with another process; run it again (at most twice)
+        if res["generate_wall"] < 0.02 or res["generate_cpu"] >= 0.9 * res["generate_wall"]:
+            break
+        print(f"  (N={n}: generation got {100 * res['generate_cpu'] / res['generate_wall']:.0f} % of the core, "
+              f"load {load:.1f}; again)", flush=True)
+        if regime == "vm_cold":
+            time.sleep(args.settle)
     return res
 
 
@@ -291,6 +303,8 @@ def summarise(runs: list[dict]) -> dict:
     med["errors"] = runs[0]["errors"]
     med["max_loadavg_before"] = max(r.get("loadavg_1min_before", 0.0) for r in runs)
     med["cpu_over_wall"] = statistics.median(r["cpu_all"] / r["wall_all"] for r in runs)
+    med["generate_cpu_over_wall"] = statistics.median(r["generate_cpu"] / r["generate_wall"] for r in runs)
+    med["attempts"] = sum(r.get("attempt", 1) for r in runs)
     return med
 
 

@@ -347,6 +347,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("file", help="a file written by dampm")
     q.add_argument("--json", action="store_true", help="one JSON object (stable keys)")
     q.set_defaults(func=cmd_info)
+
+    from .kratos.commands import add_subcommands as add_kratos_subcommands
+    add_kratos_subcommands(sub, _Formatter)  # kratos-deck, kratos-run
     return p
 
 

@@ -14,6 +14,9 @@ totals at the start of the run, and ``errors`` holds the mass balance of the run
 ``volume_vs_input``: the relative difference of what is in the domain plus the outflow from the start).
 A run folder (``dampm run --out DIR``) is reported as its newest complete checkpoint, plus ``run`` (the
 ``run.json`` summary, None while the run has not ended) and ``checkpoints`` (how many there are).
+A KRATOS deck folder (``dampm kratos-deck -o DECK``) is summarised by
+:func:`dampm_kratos.kratos.deckinfo.summarize_deck` (kind ``kratos-deck``, the totals of its material
+points, and ``run`` after ``dampm kratos-run``).
 """
 from __future__ import annotations
 
@@ -141,6 +144,9 @@ def summarize(path) -> dict:
     path = Path(path)
     if not path.exists():
         raise InputError("file not found", file=path, fix="check the path")
+    if path.is_dir() and (path / "manifest.json").exists():
+        from .kratos.deckinfo import summarize_deck  # a KRATOS deck (dampm kratos-deck)
+        return summarize_deck(path)
     if path.is_dir():
         return summarize_run(path)
     suf = path.suffix.lower()

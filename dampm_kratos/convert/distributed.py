@@ -3,10 +3,13 @@
 1. every rank reads the column heights (and positions, for the region) — a few bytes per column;
 2. the selected columns are cut into contiguous chunks holding about the same number of 3D points
    (prefix sums of ``M_p``, :func:`chunk_bounds`), so the work is balanced by output, not input;
-3. each rank converts its chunk; global ids are the prefix sum of the points before it;
-4. rank 0 creates the HDF5 file with contiguous datasets allocated at creation, and every rank writes
-   its rows straight into them at their file offsets (no gather through rank 0); the file is then renamed
-   into place (atomic). The bytes of the result do not depend on the number of ranks.
+3. rank 0 creates the HDF5 file with contiguous datasets allocated at creation (their file offsets are
+   broadcast); global ids are the prefix sum of the points before each rank's chunk;
+4. each rank converts its chunk block by block (:func:`block_bounds`, ``BLOCK_POINTS`` points into
+   reused buffers) and writes every block straight into the datasets at its file offsets (no gather
+   through rank 0, memory bounded by the block, not by the output);
+5. the conservation sums are reduced over the ranks, rank 0 adds the report attribute and renames the
+   file into place (atomic). The bytes of the datasets do not depend on the number of ranks or blocks.
 """
 from __future__ import annotations
 
@@ -20,6 +23,10 @@ from ..errors import InputError
 from ..io.particle_files import FORMAT, SCHEMA_VERSION
 from ..particles.schema import POINTS3D
 from .columns_to_points import points_per_column
+
+#: points per block of the streamed conversion: a rank converts a block into reused buffers (about
+#: 156 B per point, 10 MB) and writes it at its file offset before the next one
+BLOCK_POINTS = 1 << 16
 
 
 def chunk_bounds(counts: np.ndarray, nranks: int) -> np.ndarray:
@@ -72,9 +79,32 @@ def create_points_file(path, total: int, attrs: dict, uniform: dict):
     return layout
 
 
-def write_rows(path, layout: dict, start: int, arrays: dict):
-    """Write rows ``start .. start+len`` of every allocated dataset at its file offset (any rank)."""
-    fd = os.open(path, os.O_WRONLY)
+def block_bounds(counts: np.ndarray, target: int) -> np.ndarray:
+    """Cut consecutive columns into blocks of about ``target`` points (at least one column each).
+
+    Returns
+    -------
+    ndarray of int64, shape (nblocks + 1,)
+        Column index bounds; an empty ``counts`` gives ``[0]``.
+    """
+    n = len(counts)
+    cum = np.cumsum(counts, dtype=np.int64)
+    b = [0]
+    while b[-1] < n:
+        done = int(cum[b[-1] - 1]) if b[-1] else 0
+        j = int(np.searchsorted(cum, done + target, side="right"))
+        b.append(min(max(j, b[-1] + 1), n))
+    return np.asarray(b, dtype=np.int64)
+
+
+def write_rows(path, layout: dict, start: int, arrays: dict, fd=None):
+    """Write rows ``start .. start+len`` of every allocated dataset at its file offset (any rank).
+
+    ``fd``: an open descriptor of ``path`` (written to, left open); by default the file is opened here.
+    """
+    own = fd is None
+    if own:
+        fd = os.open(path, os.O_WRONLY)
     try:
         for name, (off, dtype, shape) in layout.items():
             if off is None:
@@ -87,4 +117,5 @@ def write_rows(path, layout: dict, start: int, arrays: dict):
             while done < len(mv):
                 done += os.pwrite(fd, mv[done:done + (1 << 30)], pos + done)
     finally:
-        os.close(fd)
+        if own:
+            os.close(fd)

@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import json
+import math
+import os
 import time
 from pathlib import Path
 
@@ -14,7 +16,7 @@ from ..io.particle_files import FORMAT, SCHEMA_VERSION, open_h5, read_h5_group, 
 from ..particles.particleset import ParticleSet
 from ..particles.schema import COLUMNS, POINTS3D
 from .columns_to_points import ConvertOptions, check_columns, convert_columns, nonfinite_columns, points_per_column
-from .distributed import chunk_bounds, create_points_file, write_rows
+from .distributed import BLOCK_POINTS, block_bounds, chunk_bounds, create_points_file, write_rows
 
 BYTES_PER_POINT = POINTS3D.bytes_per_particle
 
@@ -80,13 +82,19 @@ def region_mask(pos, region, crs=None):
     return shapely.contains_xy(poly, pos[:, 0], pos[:, 1])
 
 
+def eq4_sums(points_mass, points_volume, points_mvx, mass_per_point, mvx_per_point):
+    """The two sums of eq. (4), ``Σ V_p (m_p − M_e/N)²`` and ``Σ V_p ((mv)_p − (mv)_e/N)²`` (partial sums
+    of a block or rank add up)."""
+    return (float(points_volume @ (points_mass - mass_per_point) ** 2),
+            float(points_volume @ (points_mvx - mvx_per_point) ** 2))
+
+
 def eq4_errors(points_mass, points_volume, points_mvx, exact_mass, exact_mvx, dec):
     """The reference paper's equation (4): RMS deviation of point mass and x-momentum from the exact
     equidistributed values ``M_e / N`` and ``(mv)_e / N``, weighted by volume, over the total volume."""
     n = dec.allreduce(float(len(points_mass)), "sum")
     vt = dec.allreduce(float(points_volume.sum()), "sum")
-    s = np.array([float(points_volume @ (points_mass - exact_mass / n) ** 2),
-                  float(points_volume @ (points_mvx - exact_mvx / n) ** 2)])
+    s = np.array(eq4_sums(points_mass, points_volume, points_mvx, exact_mass / n, exact_mvx / n))
     s = dec.allreduce(s, "sum")
     return {"e_m": float(np.sqrt(s[0]) / vt), "e_mv": float(np.sqrt(s[1]) / vt)}
 
@@ -148,45 +156,15 @@ def run_convert(inp, output, opts: ConvertOptions, *, region=None, drop_nonfinit
     id0 = int(counts[:a0].sum())
     chunk = sub.subset(slice(a0, a1))
     t_read = time.perf_counter() - t0
-    t1 = time.perf_counter()
-    pts = convert_columns(chunk, terrain, opts, id0=id0)
-    t_conv = time.perf_counter() - t1
-    t1 = time.perf_counter()
-    # conservation: points against the selected columns, by global reductions
-    zc = terrain.interpolate(terrain.dzdx, chunk["position"][:, 0], chunk["position"][:, 1]) if opts.vertical_velocity == "terrain" else None
-    wz = ((chunk["velocity"][:, 0] * zc + chunk["velocity"][:, 1] *
-           terrain.interpolate(terrain.dzdy, chunk["position"][:, 0], chunk["position"][:, 1]))
-          if zc is not None else np.zeros(len(chunk)))
-    mcol = chunk["mass"]
-    loc = np.array([pts["mass"].sum(), pts["volume"].sum(), *(pts["mass"] @ pts["velocity"]),
-                    mcol.sum(), chunk["volume"].sum(), *(mcol @ chunk["velocity"]), float(mcol @ wz)])
-    tot = dec.allreduce(loc, "sum")
-    rel = lambda a, b: abs(a - b) / abs(b) if b else abs(a - b)  # noqa: E731
-    mom_scale = max(abs(tot[7]), abs(tot[8]), abs(tot[9]), 1e-300)
-    report = {
-        "input": str(path), "columns_total": len(cols), "columns_converted": len(sub), "outside_region": outside,
-        "dropped_nonfinite": dropped, "points": total, "ranks": dec.size,
-        "points_per_column": {"min": int(counts.min()) if len(counts) else 0, "max": int(counts.max()) if len(counts) else 0,
-                              "mean": float(counts.mean()) if len(counts) else 0.0},
-        "totals_points": {"mass": tot[0], "volume": tot[1], "momentum": tot[2:5].tolist()},
-        "totals_columns": {"mass": tot[5], "volume": tot[6], "momentum": [tot[7], tot[8], tot[9]]},
-        "errors": {"mass": rel(tot[0], tot[5]), "volume": rel(tot[1], tot[6]),
-                   "momentum_x": abs(tot[2] - tot[7]) / mom_scale, "momentum_y": abs(tot[3] - tot[8]) / mom_scale,
-                   "momentum_z": abs(tot[4] - tot[9]) / mom_scale},
-        "options": {"spacing_z": opts.spacing_z, "placement": opts.placement,
-                    "vertical_velocity": opts.vertical_velocity, "profile": opts.profile, "k0": opts.k0},
-    }
     rep_in = attrs.get("report") or {}
     vel = cols["velocity"]
+    eq4_exact = None
     if rep_in.get("exact_mass") is not None and region is None and len(vel) and np.all(vel == vel[0]):
-        report["eq4"] = eq4_errors(pts["mass"], pts["volume"], pts["mass"] * pts["velocity"][:, 0],
-                                   rep_in["exact_mass"], rep_in["exact_mass"] * vel[0, 0], dec)
-    t_checks = time.perf_counter() - t1
-    # write: rank 0 creates the file, every rank writes its rows, rank 0 renames it into place
+        eq4_exact = (float(rep_in["exact_mass"]), float(rep_in["exact_mass"]) * float(vel[0, 0]))
+    # rank 0 creates the file with every dataset allocated; the report attribute is added at the end
     t2 = time.perf_counter()
     out_attrs = {"format": FORMAT, "kind": "points3d", "schema_version": SCHEMA_VERSION,
-                 "package_version": __version__, "source": str(path),
-                 "report": json.dumps(report, default=float), "crs": terrain.crs.to_wkt()}
+                 "package_version": __version__, "source": str(path), "crs": terrain.crs.to_wkt()}
     if terrain.crs.to_epsg():
         out_attrs["crs_epsg"] = terrain.crs.to_epsg()
     if attrs.get("config_hash"):
@@ -202,25 +180,101 @@ def run_convert(inp, output, opts: ConvertOptions, *, region=None, drop_nonfinit
     else:
         layout = None
     layout = dec.bcast(layout)
+    t_write = time.perf_counter() - t2
+    # convert and write block by block (the block buffers are reused: no page faults, cache-warm
+    # writes); with CSV/JSON, which rank 0 gathers, the chunk is one block kept in memory
+    keep = "csv" in formats or "json" in formats
+    ccounts = counts[a0:a1]
+    blocks = block_bounds(ccounts, len(ccounts) + int(ccounts.sum()) if keep else BLOCK_POINTS)
+    bsizes = [int(ccounts[blocks[q]:blocks[q + 1]].sum()) for q in range(len(blocks) - 1)]
+    cap = max(bsizes, default=0)
+    buffers = {f.name: np.zeros((cap,) + f.shape, f.dtype) if f.name == "acceleration" else
+               np.empty((cap,) + f.shape, f.dtype) for f in POINTS3D}
+    parts = {k: [] for k in ("m", "v", "px", "py", "pz", "e_m", "e_mv")}
+    t_conv = t_checks = 0.0
+    err = None
+    fd = os.open(tmp, os.O_WRONLY) if total else None
     try:
-        write_rows(tmp, layout, id0, {k: v for k, v in pts.items()})
-        ok = 1.0
+        start = id0
+        for q in range(len(blocks) - 1):
+            c0, c1 = int(blocks[q]), int(blocks[q + 1])
+            k = bsizes[q]
+            t1 = time.perf_counter()
+            pts = convert_columns(chunk.subset(slice(c0, c1)), terrain, opts, id0=start,
+                                  out={name: a[:k] for name, a in buffers.items()})
+            t_conv += time.perf_counter() - t1
+            t1 = time.perf_counter()
+            m, v, u = pts["mass"], pts["volume"], pts["velocity"]
+            parts["m"].append(float(m.sum()))
+            parts["v"].append(float(v.sum()))
+            mom = m @ u
+            parts["px"].append(float(mom[0]))
+            parts["py"].append(float(mom[1]))
+            parts["pz"].append(float(mom[2]))
+            if eq4_exact is not None:
+                s4 = eq4_sums(m, v, m * u[:, 0], eq4_exact[0] / total, eq4_exact[1] / total)
+                parts["e_m"].append(s4[0])
+                parts["e_mv"].append(s4[1])
+            t_checks += time.perf_counter() - t1
+            t1 = time.perf_counter()
+            if fd is not None:
+                write_rows(tmp, layout, start, pts, fd=fd)
+            t_write += time.perf_counter() - t1
+            start += k
     except OSError as exc:
-        ok = 0.0
         err = exc
-    ok = dec.allreduce(ok, "min")
-    if ok < 1:
+    finally:
+        if fd is not None:
+            os.close(fd)
+    t1 = time.perf_counter()
+    # conservation: points against the selected columns, by global reductions
+    zc = terrain.interpolate(terrain.dzdx, chunk["position"][:, 0], chunk["position"][:, 1]) if opts.vertical_velocity == "terrain" else None
+    wz = ((chunk["velocity"][:, 0] * zc + chunk["velocity"][:, 1] *
+           terrain.interpolate(terrain.dzdy, chunk["position"][:, 0], chunk["position"][:, 1]))
+          if zc is not None else np.zeros(len(chunk)))
+    mcol = chunk["mass"]
+    fs = math.fsum
+    loc = np.array([fs(parts["m"]), fs(parts["v"]), fs(parts["px"]), fs(parts["py"]), fs(parts["pz"]),
+                    mcol.sum(), chunk["volume"].sum(), *(mcol @ chunk["velocity"]), float(mcol @ wz),
+                    fs(parts["e_m"]), fs(parts["e_mv"]), 0.0 if err is None else 1.0])
+    tot = dec.allreduce(loc, "sum")
+    t_checks += time.perf_counter() - t1
+    if tot[12] > 0:
         if dec.rank == 0:
             tmp.unlink(missing_ok=True)
-        raise InputError(f"writing the 3D points failed on a rank", file=output, field="-o")
+        what = f" ({err})" if err is not None else ""
+        raise InputError(f"writing the 3D points failed on {int(tot[12])} rank(s){what}", file=output, field="-o",
+                         fix="check the free space and permissions of the output folder")
+    rel = lambda a, b: abs(a - b) / abs(b) if b else abs(a - b)  # noqa: E731
+    mom_scale = max(abs(tot[7]), abs(tot[8]), abs(tot[9]), 1e-300)
+    report = {
+        "input": str(path), "columns_total": len(cols), "columns_converted": len(sub), "outside_region": outside,
+        "dropped_nonfinite": dropped, "points": total, "ranks": dec.size,
+        "points_per_column": {"min": int(counts.min()) if len(counts) else 0, "max": int(counts.max()) if len(counts) else 0,
+                              "mean": float(counts.mean()) if len(counts) else 0.0},
+        "totals_points": {"mass": tot[0], "volume": tot[1], "momentum": tot[2:5].tolist()},
+        "totals_columns": {"mass": tot[5], "volume": tot[6], "momentum": [tot[7], tot[8], tot[9]]},
+        "errors": {"mass": rel(tot[0], tot[5]), "volume": rel(tot[1], tot[6]),
+                   "momentum_x": abs(tot[2] - tot[7]) / mom_scale, "momentum_y": abs(tot[3] - tot[8]) / mom_scale,
+                   "momentum_z": abs(tot[4] - tot[9]) / mom_scale},
+        "options": {"spacing_z": opts.spacing_z, "placement": opts.placement,
+                    "vertical_velocity": opts.vertical_velocity, "profile": opts.profile, "k0": opts.k0},
+    }
+    if eq4_exact is not None:
+        report["eq4"] = {"e_m": float(np.sqrt(tot[10]) / tot[1]), "e_mv": float(np.sqrt(tot[11]) / tot[1])}
+    # every rank has written its rows: rank 0 adds the report and renames the file into place
+    t1 = time.perf_counter()
     dec.barrier()
     if dec.rank == 0:
-        import os
+        import h5py
+        with h5py.File(tmp, "r+") as h5:
+            h5.attrs["report"] = json.dumps(report, default=float)
         os.replace(tmp, output)
-    t_write = time.perf_counter() - t2
-    if "csv" in formats or "json" in formats:
+    dec.barrier()
+    t_write += time.perf_counter() - t1
+    if keep:
         from ..io.particle_files import write_csv, write_json
-        allp = dec.gather({k: v for k, v in pts.items()})
+        allp = dec.gather({f.name: buffers[f.name][:sum(bsizes)] for f in POINTS3D})   # one block
         if dec.rank == 0:
             full = ParticleSet(POINTS3D, {k: np.concatenate([d[k] for d in allp]) for k in allp[0]})
             if "csv" in formats:

@@ -267,8 +267,9 @@ class Run:
                     reason = "time-step collapse" if "collapsed" in str(exc) else "fault"
                     path = self.checkpoint(reason)
                     self.write_timeseries()
+                    # rank 0's path for every rank's message; the broadcast also keeps the other ranks
+                    # from aborting the job (cli) before rank 0 has written the checkpoint
                     path = dec.bcast(path)
-                    dec.barrier()      # no rank aborts the job before rank 0 has written the checkpoint
                     raise SolverFault(f"{exc}; checkpoint {path}", details=exc.details) from None
                 self.rows.append(row)
                 self._last_row = row

@@ -278,8 +278,11 @@ class Solver:
         sl = (slice(j0, j0 + ny), slice(i0, i0 + nx))
         pk = self.peaks
         np.maximum(pk.thickness[sl], h, out=pk.thickness[sl])
-        np.maximum(pk.speed[sl], np.where(gm > 0, sp, 0.0), out=pk.speed[sl])
-        np.maximum(pk.pressure[sl], np.where(gm > 0, self.phys.rho * sp * sp, 0.0), out=pk.pressure[sl])
+        # speed and pressure only where the flow is at least arrival_threshold thick: the velocity of a node
+        # that only the far tail of a stencil reaches (tiny mass) is not a flow speed
+        wet = h >= self.arrival_threshold
+        np.maximum(pk.speed[sl], np.where(wet, sp, 0.0), out=pk.speed[sl])
+        np.maximum(pk.pressure[sl], np.where(wet, self.phys.rho * sp * sp, 0.0), out=pk.pressure[sl])
         arr = pk.arrival[sl]
         new = (h >= self.arrival_threshold) & ~np.isfinite(arr)
         arr[new] = self.time
@@ -303,11 +306,11 @@ class Solver:
                 "centroid_x": cx, "centroid_y": cy}
 
     def _fastest(self):
-        """The particle with the largest CFL speed ``|v| + sqrt(g h)`` over all ranks (collective)."""
+        """The particle with the largest CFL speed ``|v| + sqrt(K g h)`` over all ranks (collective)."""
         local = {}
         if len(self.p):
             v, h = self.p["velocity"], self.p["height"]
-            c = np.hypot(v[:, 0], v[:, 1]) + np.sqrt(self.phys.g * np.maximum(h, 0.0))
+            c = np.hypot(v[:, 0], v[:, 1]) + np.sqrt(self._g_wave * np.maximum(h, 0.0))
             k = int(np.argmax(c))
             local = {"speed": float(c[k]), "id": int(self.p["id"][k]), "position": self.p["position"][k].tolist(),
                      "velocity": v[k].tolist(), "height": float(h[k])}

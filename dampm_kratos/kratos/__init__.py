@@ -1,0 +1,35 @@
+"""KRATOS MPMApplication decks for the 3D impact phase, and their runs.
+
+Library interface (what ``dampm kratos-deck`` and ``dampm kratos-run`` call)::
+
+    from dampm_kratos.kratos import DeckOptions, write_deck, run_deck, summarize_deck
+    man = write_deck("points.h5", "dtm.tif", "wall.geojson", "deck/", DeckOptions(end_time=3.0))
+    summary = run_deck("deck/", end_time=3.0)          # KRATOS in a child process
+    info = summarize_deck("deck/")                      # totals of the deck's points (+ run)
+
+Modules: :mod:`.deck` (the writer and its options), :mod:`.grid` (terrain-following hexahedral grid),
+:mod:`.barrier` (barrier geometry: files, L-shape, surfaces), :mod:`.materials` (rheology → law, the
+KRATOS check), :mod:`.processes` (the processes KRATOS loads from this package), :mod:`.driver` (the
+child process), :mod:`.runner` (starts and watches it), :mod:`.forces` (impact-force arithmetic),
+:mod:`.deckinfo` (``dampm info DECK``), :mod:`.synthetic` (small test cases), :mod:`.textfmt` (fast
+.mdpa number formatting), :mod:`.compat` (importing KRATOS). Nothing here imports KRATOS at import time.
+"""
+from __future__ import annotations
+
+_EXPORTS = {
+    "DeckOptions": ".deck", "write_deck": ".deck",
+    "run_deck": ".runner", "KratosRunError": ".runner", "read_force": ".runner",
+    "summarize_deck": ".deckinfo",
+    "Barrier": ".barrier", "read_barrier": ".barrier", "l_shape": ".barrier", "parse_barrier_spec": ".barrier",
+    "TerrainGrid": ".grid", "block_case": ".synthetic",
+    "INSTALL_COMMAND": ".compat", "KratosMissingError": ".compat",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name):
+    if name in _EXPORTS:
+        import importlib
+        return getattr(importlib.import_module(_EXPORTS[name], __name__), name)
+    raise AttributeError(name)

@@ -79,6 +79,8 @@ class DeckOptions:
         Per material id (or 'default'): ``{"law", "parameters"}`` or ``{"rheology", "mu", ...}``.
     remove_inside : bool
         Drop material points inside the barrier at the start (reported) instead of refusing.
+    barrier_height, barrier_thickness, barrier_slope : float, m, m, degrees
+        Override the attributes of a barrier file (or complete an L-shape spec).
     check_kratos : bool
         Check the laws and parameters with the installed KRATOS (needs KRATOS).
     decimals : int
@@ -106,6 +108,9 @@ class DeckOptions:
     remove_inside: bool = False
     check_kratos: bool = True
     decimals: int = 6
+    barrier_height: float | None = None
+    barrier_thickness: float | None = None
+    barrier_slope: float | None = None
 
     def check(self):
         def pos(name, v, allow_none=True):
@@ -113,7 +118,8 @@ class DeckOptions:
                 return
             if not (isinstance(v, (int, float)) and v > 0 and math.isfinite(v)):
                 raise InputError(f"{name} must be a positive number, got {v!r}", field=f"--{name.replace('_', '-')}")
-        for name in ("cell", "cell_z", "grid_height", "time_step", "output_interval", "wave_speed"):
+        for name in ("cell", "cell_z", "grid_height", "time_step", "output_interval", "wave_speed",
+                     "barrier_height", "barrier_thickness"):
             pos(name, getattr(self, name))
         pos("end_time", self.end_time, False)
         pos("cfl", self.cfl, False)
@@ -205,9 +211,18 @@ def _check_points(parts, file=None):
             raise InputError(f"{int(bad.sum())} points have {name} <= 0 (first: id {int(parts['id'][k])})",
                              file=file, field=name, fix="every material point needs a positive mass and volume")
     ids = parts["id"]
-    if len(np.unique(ids)) != n:
+    s = ids if bool(np.all(ids[1:] > ids[:-1])) else np.sort(ids)
+    if n > 1 and not bool(np.all(s[1:] != s[:-1])):
         raise InputError("particle ids are not unique", file=file, field="id",
                          fix="regenerate the 3D points (dampm convert gives unique ids)")
+
+
+def _round_sig(a, digits: int):
+    """Round to ``digits`` significant digits (the density key of a body part)."""
+    a = np.asarray(a, float)
+    e = np.floor(np.log10(np.abs(a)))
+    f = 10.0 ** (digits - 1 - e)
+    return np.round(a * f) / f
 
 
 def _nice(v: float) -> float:
@@ -221,7 +236,7 @@ def _nice(v: float) -> float:
 # --- the deck ------------------------------------------------------------------------------------
 
 def write_deck(points, terrain, barrier, out_dir, options: DeckOptions | None = None, *, crs=None,
-               progress=None) -> dict:
+               progress=None, timings: dict | None = None) -> dict:
     """Write a KRATOS deck (see the module docstring for its files).
 
     Parameters
@@ -235,6 +250,8 @@ def write_deck(points, terrain, barrier, out_dir, options: DeckOptions | None = 
     crs : str or CRS, optional
         CRS of a DTM that declares none (default: the points' CRS).
     progress : callable(str), optional
+    timings : dict, optional
+        Filled with the wall time of each stage [s] (not written: the deck stays deterministic).
 
     Returns
     -------
@@ -246,7 +263,16 @@ def write_deck(points, terrain, barrier, out_dir, options: DeckOptions | None = 
     from ..io.terrain import Terrain, parse_crs, read_terrain
     from .barrier import Barrier, parse_barrier_spec
 
+    import time as _time
     say = progress or (lambda m: None)
+    clock = {"t": _time.perf_counter()}
+    tim = timings if timings is not None else {}
+
+    def lap(name):
+        now = _time.perf_counter()
+        tim[name] = tim.get(name, 0.0) + now - clock["t"]
+        clock["t"] = now
+
     opts = options or DeckOptions()
     opts.check()
     warnings_: list[str] = []
@@ -283,7 +309,8 @@ def write_deck(points, terrain, barrier, out_dir, options: DeckOptions | None = 
                          field="crs", fix="give the DTM the points were made on (same CRS)")
     if barrier is not None and not isinstance(barrier, Barrier):
         bspec = str(barrier)
-        barrier = parse_barrier_spec(bspec, crs=terrain.crs)
+        barrier = parse_barrier_spec(bspec, crs=terrain.crs, height=opts.barrier_height,
+                                     thickness=opts.barrier_thickness, slope=opts.barrier_slope)
         bp = Path(bspec)
         if bp.exists():
             inputs["barrier"] = {"path": bspec, "sha256": _shp_hash(bp) if bp.suffix.lower() == ".shp" else sha256_file(bp)}
@@ -291,6 +318,8 @@ def write_deck(points, terrain, barrier, out_dir, options: DeckOptions | None = 
             inputs["barrier"] = {"spec": bspec}
     elif barrier is not None:
         inputs["barrier"] = {"spec": barrier.source, "params": barrier.params}
+
+    lap("read")
 
     def ground(x, y):
         x = np.asarray(x, float)
@@ -300,7 +329,7 @@ def write_deck(points, terrain, barrier, out_dir, options: DeckOptions | None = 
 
     # --- sort points; sizes, speeds, thickness
     n0 = len(parts)
-    order = np.argsort(parts["id"], kind="stable")
+    order = slice(None) if bool(np.all(parts["id"][1:] > parts["id"][:-1])) else np.argsort(parts["id"], kind="stable")
     pos = parts["position"][order]
     vel = parts["velocity"][order]
     mass = parts["mass"][order]
@@ -474,7 +503,7 @@ def write_deck(points, terrain, barrier, out_dir, options: DeckOptions | None = 
         if len(cand):
             ttop = barrier.top(pos[cand, 0], pos[cand, 1], ground)
             inside[cand] = pos[cand, 2] <= ttop
-        ok_loc, el, _, _, _ = grid.locate(np.column_stack([lx, ly, pos[:, 2]]))
+        ok_loc, el = grid.cell_index(np.column_stack([lx, ly, pos[:, 2]]))
         if len(solid_elements):
             is_solid = np.zeros(grid.n_elements, bool)
             is_solid[solid_elements - 1] = True
@@ -494,31 +523,39 @@ def write_deck(points, terrain, barrier, out_dir, options: DeckOptions | None = 
     n = len(ids)
     if n == 0:
         raise InputError("no material point is left outside the barrier", field="--barrier")
-    ok_loc, _, _, _, _ = grid.locate(np.column_stack([lx, ly, pos[:, 2]]))
+    ok_loc, _ = grid.cell_index(np.column_stack([lx, ly, pos[:, 2]]))
     if not ok_loc.all():
         bad = ~ok_loc
         raise InputError(f"{int(bad.sum())} points lie outside the grid (first id {int(ids[bad][0])} at "
                          f"{pos[bad][0].round(3).tolist()})", field="--grid-height",
                          fix="give a higher --grid-height, or a larger --region")
 
+    lap("grid_and_barrier")
     # --- materials and body parts (material id, density)
     dens = mass / vol
-    dkey = np.array([float(f"{d:.10g}") for d in dens]) if n < 200_000 else np.round(dens, 6)
-    keys = np.rec.fromarrays([mat, dkey], names="m,d")
-    ukeys, part = np.unique(keys, return_inverse=True)
+    dkey = _round_sig(dens, 10)
+    if bool(np.all(mat == mat[0])) and bool(np.all(dkey == dkey[0])):
+        ukeys = np.rec.fromarrays([mat[:1], dkey[:1]], names="m,d")
+        part = np.zeros(n, np.int64)
+    else:
+        keys = np.rec.fromarrays([mat, dkey], names="m,d")
+        ukeys, part = np.unique(keys, return_inverse=True)
+        part = part.reshape(-1)
     if len(ukeys) > 256:
         raise InputError(f"the points have {len(ukeys)} distinct (material, density) pairs; at most 256 body "
                          "parts are written", field="mass", fix="give points of a few densities")
-    rheo = dict(opts.rheology) if opts.rheology else None
-    rheo_src = "options"
-    if rheo is None:
-        rheo = rheology_of_points(parts)
-        rheo_src = "points' source run"
-    if rheo is None:
-        rheo = {"model": "water"}
-        rheo_src = "default (no rheology recorded with the points)"
-        warnings_.append("no rheology recorded with the points: water (DispNewtonianFluid3DLaw) is used; "
-                         "pass --rheology to choose")
+    given = {k: v for k, v in (opts.rheology or {}).items() if v is not None}
+    if "model" in given:
+        rheo, rheo_src = given, "options"
+    else:
+        rec = rheology_of_points(parts)
+        if rec is not None:
+            rheo, rheo_src = {**rec, **given}, "points' source run" + (" with options" if given else "")
+        else:
+            rheo, rheo_src = {"model": "water", **given}, "default (no rheology recorded with the points)"
+            if not (opts.law or opts.materials):
+                warnings_.append("no rheology recorded with the points: water (DispNewtonianFluid3DLaw) is used; "
+                                 "pass --rheology to choose")
     v_ref = max(vmax, math.sqrt(2 * g * h_flow))
     c_default = opts.wave_speed or max(10.0 * v_ref, 10.0)
     from .materials import apply_override, check_material, default_material
@@ -550,10 +587,12 @@ def write_deck(points, terrain, barrier, out_dir, options: DeckOptions | None = 
         part_info.append({"name": name, "properties_id": k + 1, "material": mid, "density": rho,
                           "count": int(sel.sum()), "mass": float(mass[sel].sum()), "volume": float(vol[sel].sum()),
                           "wave_speed": c, **spec.to_dict()})
-    order = np.lexsort((ids, part))
-    pos, vel, mass, vol, ids, mat = pos[order], vel[order], mass[order], vol[order], ids[order], mat[order]
-    stress, column, size, part = stress[order], column[order], size[order], part[order]
+    if len(ukeys) > 1:  # ids are sorted: a stable sort by part gives (part, id) order
+        order = np.argsort(part, kind="stable")
+        pos, vel, mass, vol, ids, mat = pos[order], vel[order], mass[order], vol[order], ids[order], mat[order]
+        stress, column, size, part = stress[order], column[order], size[order], part[order]
 
+    lap("materials")
     # --- time
     hmin = min(h, dz)
     dt_stable = opts.cfl * hmin / (c_max + v_ref)
@@ -576,33 +615,39 @@ def write_deck(points, terrain, barrier, out_dir, options: DeckOptions | None = 
               + " \u2014 do not edit\n"
               + f"// coordinates: x, y local (map minus origin {origin[0]:.1f}, {origin[1]:.1f}), z elevation [m]\n")
     say(f"writing the body: {n} points in {len(part_info)} part(s)")
-    _write_body(out_dir / "body.mdpa", header, pos, origin, size, part, part_info, opts.decimals)
+    hashes = {"body.mdpa": _write_body(out_dir / "body.mdpa", header, pos, origin, size, part, part_info, opts.decimals)}
     say(f"writing the grid: {nx} x {ny} x {nz} cells of {h:g} x {h:g} x {dz:g} m")
     node_sets = {"ground": ground_nodes, "barrier": barrier_nodes, "walls_x": walls_x, "walls_y": walls_y}
-    _write_grid(out_dir / "grid.mdpa", header, grid, node_sets, opts.decimals)
+    lap("body_mdpa")
+    hashes["grid.mdpa"] = _write_grid(out_dir / "grid.mdpa", header, grid, node_sets, opts.decimals)
     mats = {"properties": [{"model_part_name": f"Initial_MPM_Material.{p['name']}", "properties_id": p["properties_id"],
                             "Material": {"constitutive_law": {"name": p["law"]},
                                          "Variables": {"DENSITY": p["density"], "MATERIAL_POINTS_PER_ELEMENT": 1,
                                                        **p["parameters"]},
                                          "Tables": {}}} for p in part_info]}
+    lap("grid_mdpa")
     _write_json(out_dir / "materials.json", mats)
     state = np.zeros(n, STATE_DTYPE)
     state["id"], state["position"], state["velocity"] = ids, pos, vel
     state["position_local"] = np.column_stack([pos[:, 0] - origin[0], pos[:, 1] - origin[1], pos[:, 2]])
     state["mass"], state["volume"], state["stress"] = mass, vol, stress
     state["material"], state["part"], state["column"] = mat, part, column
-    np.save(out_dir / "state" / "points.npy", state)
-    np.save(out_dir / "state" / "grid_ground.npy", grid.zb)
+    hashes["state/points.npy"] = _save_npy(out_dir / "state" / "points.npy", state)
+    del state
+    hashes["state/grid_ground.npy"] = _save_npy(out_dir / "state" / "grid_ground.npy", grid.zb)
     _write_json(out_dir / "state" / "grid.json", grid.to_dict())
     for name, arr in node_sets.items():
-        np.save(out_dir / "state" / f"{name}_nodes.npy", arr.astype(np.int64))
-    np.save(out_dir / "state" / "barrier_solid_elements.npy", solid_elements)
+        hashes[f"state/{name}_nodes.npy"] = _save_npy(out_dir / "state" / f"{name}_nodes.npy", arr.astype(np.int64))
+    hashes["state/barrier_solid_elements.npy"] = _save_npy(out_dir / "state" / "barrier_solid_elements.npy",
+                                                           solid_elements)
     constrained = {"ground": [opts.ground == "noslip", opts.ground == "noslip", True], "barrier": [True, True, True],
                    "walls_x": [True, False, False], "walls_y": [False, True, False]}
     active_sets = [s for s in ("barrier", "walls_x", "walls_y", "ground") if len(node_sets[s])]
     params = _project_parameters(opts, dt, out_int, check_every, active_sets, constrained, g)
     _write_json(out_dir / "ProjectParameters.json", params)
+    lap("state")
     _write_barrier_files(out_dir, barrier, ground, grid, solid_elements, terrain.crs, h)
+    lap("barrier_files")
 
     from .compat import versions
     tot_mom = (mass @ vel).tolist()
@@ -635,8 +680,11 @@ def write_deck(points, terrain, barrier, out_dir, options: DeckOptions | None = 
                       "basis": "about 10 us per material point and 5 us per grid cell per explicit step (one thread)"},
         "warnings": warnings_,
     }
-    manifest["files"] = {f: sha256_file(out_dir / f) for f in DECK_FILES if (out_dir / f).exists()}
+    manifest["files"] = {f: hashes[f] if f in hashes else sha256_file(out_dir / f) for f in DECK_FILES
+                         if (out_dir / f).exists()}
     _write_json(out_dir / "manifest.json", manifest)
+    lap("manifest")
+    tim["total"] = sum(v for k, v in tim.items() if k != "total")
     for w in warnings_:
         say(f"warning: {w}")
     return manifest
@@ -693,61 +741,86 @@ def _json_default(o):
     raise TypeError(f"cannot write {type(o).__name__} to JSON")
 
 
-def _write_body(path, header, pos, origin, size, part, part_info, decimals):
+class _HashedFile:
+    """A binary file that feeds every write to sha256 (so the manifest needs no second read)."""
+
+    def __init__(self, fh):
+        self.fh = fh
+        self.h = hashlib.sha256()
+
+    def write(self, b):
+        self.h.update(b)
+        return self.fh.write(b)
+
+    def hexdigest(self) -> str:
+        return self.h.hexdigest()
+
+
+def _write_hashed(path, writer) -> str:
+    """Write a file atomically through ``writer(hashed_file)``; returns its sha256."""
     from ..io.atomic import atomic_path
-    from .grid import HEX_OFFSETS
-    from .textfmt import format_float_rows, format_int_rows
-    n = len(pos)
-    loc = np.column_stack([pos[:, 0] - origin[0], pos[:, 1] - origin[1], pos[:, 2]])
-    half = 0.5 * size
-    signs = 2.0 * HEX_OFFSETS - 1.0  # (8, 3) of ±1
-    nodes = (loc[:, None, :] + signs[None, :, :] * half[:, None, None]).reshape(-1, 3)
-    node_ids = np.arange(1, 8 * n + 1, dtype=np.int64)
-    elem = np.empty((n, 10), np.int64)
-    elem[:, 0] = np.arange(1, n + 1)
-    elem[:, 1] = part + 1
-    elem[:, 2:] = node_ids.reshape(n, 8)
     with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        hf = _HashedFile(fh)
+        writer(hf)
+    return hf.hexdigest()
+
+
+def _save_npy(path, arr) -> str:
+    return _write_hashed(path, lambda f: np.lib.format.write_array(f, np.ascontiguousarray(arr), allow_pickle=False))
+
+
+def _write_body(path, header, pos, origin, size, part, part_info, decimals) -> str:
+    from .textfmt import write_cube_elements, write_cube_nodes, write_int_rows
+    n = len(pos)
+    loc = np.empty((n, 3))
+    loc[:, 0] = pos[:, 0] - origin[0]
+    loc[:, 1] = pos[:, 1] - origin[1]
+    loc[:, 2] = pos[:, 2]
+
+    def write(fh):
         fh.write(header.encode())
         fh.write(f"// body: {n} material points, one hexahedron each (a cube of the point's volume centred on it)\n".encode())
         fh.write(b"\nBegin ModelPartData\nEnd ModelPartData\n\n")
         for p in part_info:
             fh.write(f"Begin Properties {p['properties_id']}\nEnd Properties\n".encode())
         fh.write(b"\nBegin Nodes\n")
-        fh.write(format_float_rows(node_ids, nodes, decimals))
+        write_cube_nodes(fh, loc, 0.5 * size, decimals, first_id=1)
         fh.write(b"End Nodes\n\nBegin Elements MPMUpdatedLagrangian3D8N\n")
-        fh.write(format_int_rows(elem))
+        write_cube_elements(fh, part + 1, first_id=1, first_node=1)
         fh.write(b"End Elements\n")
         for k, p in enumerate(part_info):
             fh.write(f"\nBegin SubModelPart {p['name']}\n  Begin SubModelPartNodes\n  End SubModelPartNodes\n"
                      f"  Begin SubModelPartElements\n".encode())
-            fh.write(format_int_rows((np.flatnonzero(part == k) + 1).reshape(-1, 1)))
+            sel = np.arange(1, n + 1) if len(part_info) == 1 else np.flatnonzero(part == k) + 1
+            write_int_rows(fh, sel.reshape(-1, 1))
             fh.write(b"  End SubModelPartElements\nEnd SubModelPart\n")
+    return _write_hashed(path, write)
 
 
-def _write_grid(path, header, grid: TerrainGrid, node_sets: dict, decimals):
-    from ..io.atomic import atomic_path
-    from .textfmt import format_float_rows, format_int_rows
+def _write_grid(path, header, grid: TerrainGrid, node_sets: dict, decimals) -> str:
+    from .textfmt import write_float_rows, write_int_rows
     coords = grid.node_coordinates()
     conn = grid.connectivity()
     elem = np.empty((grid.n_elements, 10), np.int64)
     elem[:, 0] = np.arange(1, grid.n_elements + 1)
     elem[:, 1] = 0
     elem[:, 2:] = conn
-    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+
+    def write(fh):
         fh.write(header.encode())
         fh.write(f"// background grid: {grid.nx} x {grid.ny} x {grid.nz} terrain-following hexahedra, plan cell "
                  f"{grid.h:g} m, layer {grid.dz:g} m; node sub-model-parts: {', '.join(node_sets)}\n".encode())
         fh.write(b"\nBegin ModelPartData\nEnd ModelPartData\n\nBegin Properties 0\nEnd Properties\n\nBegin Nodes\n")
-        fh.write(format_float_rows(np.arange(1, grid.n_nodes + 1), coords, decimals))
+        write_float_rows(fh, np.arange(1, grid.n_nodes + 1), coords, decimals)
         fh.write(b"End Nodes\n\nBegin Elements Element3D8N\n")
-        fh.write(format_int_rows(elem))
+        write_int_rows(fh, elem)
         fh.write(b"End Elements\n")
         for name, ids in node_sets.items():
             fh.write(f"\nBegin SubModelPart {name}\n  Begin SubModelPartNodes\n".encode())
             if len(ids):
-                fh.write(format_int_rows(np.asarray(ids, np.int64).reshape(-1, 1)))
+                write_int_rows(fh, np.asarray(ids, np.int64).reshape(-1, 1))
             fh.write(b"  End SubModelPartNodes\nEnd SubModelPart\n")
+    return _write_hashed(path, write)
 
 
 def _project_parameters(opts, dt, out_int, check_every, active_sets, constrained, g) -> dict:
@@ -797,7 +870,7 @@ def _write_barrier_files(out_dir: Path, barrier, ground, grid: TerrainGrid, soli
     origin = np.array([grid.origin[0], grid.origin[1], 0.0])
     if barrier is not None:
         from .barrier import surface_mesh
-        pts, tris = surface_mesh(barrier, ground, h / 2)
+        pts, tris = surface_mesh(barrier, ground, max(h / 2, barrier.footprint(ground).length / 500))
     else:
         pts, tris = np.zeros((0, 3)), np.zeros((0, 3), np.int64)
     with atomic_path(out_dir / "barrier.vtu", suffix=".vtu") as tmp:

@@ -115,17 +115,32 @@ class TerrainGrid:
         return np.stack([self.node_id(i + a, j + b, k + c) for a, b, c in HEX_OFFSETS], axis=1)
 
     def ground_at(self, x, y):
-        """Elevation of the grid's bottom face at local plan points (bilinear over each column)."""
-        fx = np.clip((np.asarray(x, float) - self.x0) / self.h, 0.0, self.nx)
-        fy = np.clip((np.asarray(y, float) - self.y0) / self.h, 0.0, self.ny)
-        i = np.minimum(fx.astype(np.int64), self.nx - 1)
-        j = np.minimum(fy.astype(np.int64), self.ny - 1)
-        tx, ty = fx - i, fy - j
-        zb = self.zb
-        return ((1 - tx) * (1 - ty) * zb[j, i] + tx * (1 - ty) * zb[j, i + 1]
-                + (1 - tx) * ty * zb[j + 1, i] + tx * ty * zb[j + 1, i + 1])
+        """Elevation of the grid's bottom face at local plan points (bilinear over each column;
+        clamped to the grid outside it)."""
+        from ..kernels.interp import bilinear
+        x = np.ascontiguousarray(np.ravel(x), dtype=np.float64)
+        y = np.ascontiguousarray(np.ravel(y), dtype=np.float64)
+        return bilinear(self.zb, x, y, x0=self.x0, y0=self.y0, dx=self.h, dy=self.h)
 
     # --- point location and shape functions -------------------------------------------------------
+    def cell_index(self, pos):
+        """Whether points are inside the grid, and their 0-based element index (-1 outside).
+
+        The cheap part of :meth:`locate` (no shape functions).
+        """
+        pos = np.asarray(pos, float).reshape(-1, 3)
+        fx = (pos[:, 0] - self.x0) / self.h
+        fy = (pos[:, 1] - self.y0) / self.h
+        i = np.minimum(np.floor(fx), self.nx - 1).astype(np.int64)
+        j = np.minimum(np.floor(fy), self.ny - 1).astype(np.int64)
+        ok = (fx >= 0) & (fx <= self.nx) & (fy >= 0) & (fy <= self.ny)
+        fz = (pos[:, 2] - self.ground_at(pos[:, 0], pos[:, 1])) / self.dz
+        k = np.minimum(np.floor(fz), self.nz - 1).astype(np.int64)
+        ok &= (fz >= 0) & (fz <= self.nz)
+        el = np.where(ok, np.clip(i, 0, self.nx - 1) + self.nx * (np.clip(j, 0, self.ny - 1)
+                                                                 + self.ny * np.clip(k, 0, self.nz - 1)), -1)
+        return ok, el
+
     def locate(self, pos):
         """Element and trilinear shape functions of points.
 

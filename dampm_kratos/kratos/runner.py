@@ -22,7 +22,7 @@ import numpy as np
 
 from ..errors import DampmError, InputError
 
-STEP_LINE = re.compile(rb"dampm step (\d+) time (\S+) points (\d+)")
+STEP_LINE = re.compile(rb"dampm step (\d+) time (\S+) points (\d+)(?: wall (\S+))?")
 
 
 class KratosRunError(DampmError):
@@ -65,6 +65,23 @@ def _last_step(path: Path):
     if m is None:
         return None
     return int(m.group(1)), float(m.group(2)), int(m.group(3))
+
+
+def _loop_cost(path: Path):
+    """Wall seconds per step of the time loop, from the first and the last step lines (no start-up)."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(1 << 18)
+    except OSError:
+        return None
+    first = STEP_LINE.search(head)
+    last = None
+    for last in STEP_LINE.finditer(_tail(path)):
+        pass
+    if not first or not last or first.group(4) is None or last.group(4) is None:
+        return None
+    n = int(last.group(1)) - int(first.group(1))
+    return (float(last.group(4)) - float(first.group(4))) / n if n > 0 else None
 
 
 def _describe_rc(rc: int) -> str:
@@ -202,7 +219,7 @@ def summarize_run(deck: Path, man: dict, t_end: float, wall: float, threads: int
         "impulse_stress": bs.get("impulse"), "impulse_momentum": bm.get("impulse"),
         "force_smoothing_samples": frc.get("smoothing_samples"),
         "wall_time": wall, "threads": threads,
-        "seconds_per_step": wall / max(pts["steps"], 1),
+        "seconds_per_step": _loop_cost(run / "kratos.log"),
         "files": {"log": str(run / "kratos.log"), "force_csv": str(run / "force.csv"), "points_series": pts["series"],
                   "start_state": str(run / "start_state.npy")},
         "force": frc, "points": {k: pts[k] for k in ("lost_ids", "crossing_ids", "check_every", "max_speed_sampled", "outputs")},

@@ -1,0 +1,183 @@
+"""The ``dampm kratos-deck`` and ``dampm kratos-run`` subcommands (parsers and handlers).
+
+:func:`add_subcommands` is called by :func:`dampm_kratos.cli.build_parser`; the handlers only parse
+flags into :class:`~dampm_kratos.kratos.deck.DeckOptions` and call the library.
+"""
+from __future__ import annotations
+
+import json
+import sys
+import textwrap
+
+from ..errors import InputError
+
+DECK_HELP = textwrap.dedent("""\
+    A KRATOS MPMApplication deck for the 3D impact phase: every 3D material point becomes one small
+    hexahedral body element (a cube of its volume) with one material point at its centroid, whose
+    velocity, mass and volume a process of this package sets at start-up; a terrain-following
+    Element3D8N background grid over the points and the barrier (bottom node layer fixed: the ground),
+    high enough for the run-up h + v^2/2g times --runup-factor; the barrier's grid nodes fixed in all
+    components; gravity; the impact-force and output processes. Rheology -> constitutive law by the
+    documented default mapping (water -> DispNewtonianFluid3DLaw, coulomb -> HenckyMCPlastic3DLaw with
+    phi = atan mu, bingham -> near-frictionless Mohr-Coulomb with cohesion tau_y), or any law and
+    parameters of the installed KRATOS (--law, --param, --materials), checked with KRATOS.
+
+    --barrier is a line or polygon file (GeoJSON, Shapefile; attributes height, thickness, slope or
+    vertex Z as crest elevation, as AvaFrame's dam files), or an L-shape:
+      L:x=X,y=Y,height=H,leg1=L1,leg2=L2,thickness=T[,angle=DEG][,slope=DEG]
+    (corner at X, Y; leg 1 along DEG counter-clockwise from east, leg 2 at DEG + 90), or 'none'.
+
+    Output (deterministic): ProjectParameters.json, materials.json, body.mdpa, grid.mdpa, state/,
+    barrier.vtu (ParaView), manifest.json (inputs with sha256, versions, totals, estimates, warnings).
+    Details: docs/kratos.md.
+
+    examples:
+      dampm kratos-deck points.h5 --dtm dtm.tif --barrier wall.geojson --barrier-height 5 -o deck/
+      dampm kratos-deck points.h5 --dtm avaKot.asc --crs EPSG:31287 --barrier DAM/dam.shp \\
+          --barrier-thickness 4 --rheology coulomb --mu 0.4 -o deck/
+      dampm kratos-deck points.h5 --dtm dtm.tif --barrier L:x=300,y=500,height=20,leg1=100,leg2=40,thickness=3 \\
+          --law HenckyMCPlastic3DLaw --param YOUNG_MODULUS=2e7 --param INTERNAL_FRICTION_ANGLE=0.5 -o deck/
+
+    exit codes: 0 done, 2 bad input (the message names the file, the field and a fix).
+    """)
+
+RUN_HELP = textwrap.dedent("""\
+    Runs a deck in KRATOS in a child process (python -m dampm_kratos.kratos.driver), with progress
+    lines, its log in DECK/run/kratos.log and OMP_NUM_THREADS respected (default 1). A crash is reported
+    with the step, the time and the last lines of the log. Results in DECK/run/: summary.json (mass in
+    and out of the grid, points lost, points crossing the barrier, peak impact force), force.csv and
+    force.png (the force on the barrier from the points' stresses and from their momentum),
+    points/points.pvd (ParaView series of the material points), start_state.npy.
+
+    examples:
+      dampm kratos-run deck/
+      OMP_NUM_THREADS=2 dampm kratos-run deck/ --end-time 1.5 --json
+      dampm info deck/ --json
+
+    exit codes: 0 done, 2 bad deck or KRATOS stopped (message with step, time and log lines).
+    """)
+
+
+def _floats(text, flag, n):
+    try:
+        vals = [float(v) for v in str(text).replace(" ", "").split(",")]
+    except ValueError:
+        raise InputError(f"{flag} expects {n} comma-separated numbers, got {text!r}", field=flag) from None
+    if len(vals) != n:
+        raise InputError(f"{flag} expects {n} comma-separated numbers, got {len(vals)}", field=flag)
+    return vals
+
+
+def _params(items):
+    out = {}
+    for it in items or []:
+        if "=" not in it:
+            raise InputError(f"--param expects NAME=VALUE, got {it!r}", field="--param",
+                             fix="e.g. --param YOUNG_MODULUS=2e7")
+        k, v = it.split("=", 1)
+        try:
+            out[k.strip()] = float(v)
+        except ValueError:
+            raise InputError(f"--param {k.strip()} must be a number, got {v!r}", field="--param") from None
+    return out
+
+
+def _say(a):
+    return (lambda m: None) if a.quiet else (lambda m: print(f"[dampm] {m}", file=sys.stderr, flush=True))
+
+
+def cmd_kratos_deck(a) -> int:
+    from pathlib import Path
+    from .deck import DeckOptions, write_deck
+    from .materials import read_materials_file
+    rheo = {"model": a.rheology, "mu": a.mu, "tau_y": a.tau_y, "viscosity": a.viscosity}
+    opts = DeckOptions(cell=a.cell, cell_z=a.cell_z, margin=a.margin,
+                       region=tuple(_floats(a.region, "--region", 4)) if a.region else None,
+                       grid_height=a.grid_height, runup_factor=a.runup_factor, sides=a.sides, ground=a.ground,
+                       end_time=a.end_time, time_step=a.time_step, cfl=a.cfl, output_interval=a.output_interval,
+                       gravity=a.gravity, wave_speed=a.wave_speed,
+                       rheology={k: v for k, v in rheo.items() if v is not None} or None,
+                       law=a.law, parameters=_params(a.param),
+                       materials=read_materials_file(a.materials) if a.materials else None,
+                       remove_inside=a.remove_inside, check_kratos=not a.no_kratos_check)
+    barrier = None if a.barrier.lower() == "none" else a.barrier
+    opts.barrier_height, opts.barrier_thickness, opts.barrier_slope = a.barrier_height, a.barrier_thickness, a.barrier_slope
+    man = write_deck(a.points, a.dtm, barrier, Path(a.output), opts, crs=a.crs, progress=_say(a))
+    say = _say(a)
+    g, t = man["grid"], man["time"]
+    say(f"deck {a.output}: {man['totals']['count']} points, grid {g['nx']} x {g['ny']} x {g['nz']} "
+        f"({g['elements']} cells, {g['height']:.3g} m high, run-up estimate {g['runup']['estimate']:.3g} m), "
+        f"{t['steps']} steps of {t['time_step']:.3g} s, about {man['estimates']['seconds_total_1_thread']:.3g} s "
+        f"of KRATOS on one thread")
+    if a.json:
+        print(json.dumps(man, default=str))
+    return 0
+
+
+def cmd_kratos_run(a) -> int:
+    from .runner import run_deck
+    s = run_deck(a.deck, a.end_time, threads=a.threads, progress=_say(a), timeout=a.timeout, plot=not a.no_plot)
+    _say(a)(f"done: t = {s['end_time']:.4g} s in {s['steps']} steps, {s['wall_time']:.1f} s; points "
+            f"{s['points_start']} -> {s['points_end']} ({s['points_lost']} left the grid), crossing the barrier "
+            f"{s['points_crossing_barrier']}, peak force {s['peak_force'] or 0:.4g} N; {a.deck}/run/summary.json")
+    if a.json:
+        print(json.dumps(s, default=str))
+    return 0
+
+
+def add_subcommands(sub, formatter):
+    """Add ``kratos-deck`` and ``kratos-run`` to the ``dampm`` subparsers."""
+    q = sub.add_parser("kratos-deck", help="KRATOS MPM deck from 3D points, a DTM and a barrier",
+                       description=DECK_HELP, formatter_class=formatter)
+    q.add_argument("points", metavar="PARTICLES3D", help="3D particle file (dampm convert -o OUT.h5)")
+    g = q.add_argument_group("inputs")
+    g.add_argument("--dtm", required=True, metavar="FILE", help="DTM (GeoTIFF or ESRI ASCII grid)")
+    g.add_argument("--crs", help="CRS of a DTM without one (default: the points' CRS), e.g. EPSG:31287")
+    g.add_argument("--barrier", required=True, metavar="FILE|L:...|none", help="barrier line/polygon file or L-shape spec")
+    g.add_argument("--barrier-height", type=float, metavar="M", help="height above the ground (overrides attributes / Z)")
+    g.add_argument("--barrier-thickness", type=float, metavar="M", help="thickness (crest width) [m]")
+    g.add_argument("--barrier-slope", type=float, metavar="DEG", help="side slope [deg] (90: vertical walls)")
+    g.add_argument("--remove-inside", action="store_true", help="drop points inside the barrier (reported) instead of refusing")
+    g = q.add_argument_group("grid")
+    g.add_argument("--cell", type=float, metavar="M", help="plan cell size (default: 2 x median point size)")
+    g.add_argument("--cell-z", type=float, metavar="M", help="layer height (default: --cell)")
+    g.add_argument("--margin", type=float, metavar="M", help="around the points and the barrier (default: 3 cells)")
+    g.add_argument("--region", metavar="XMIN,YMIN,XMAX,YMAX", help="the 3D region (grid plan extent), map coordinates")
+    g.add_argument("--grid-height", type=float, metavar="M", help="grid height above the ground (default: run-up estimate)")
+    g.add_argument("--runup-factor", type=float, default=1.5, help="safety factor of the run-up estimate (default 1.5)")
+    g.add_argument("--sides", choices=("open", "walls"), default="open", help="grid sides: open or free-slip walls")
+    g.add_argument("--ground", choices=("noslip", "slip"), default="noslip",
+                   help="bottom layer: all components fixed, or only z (free slip, exact on flat ground)")
+    g = q.add_argument_group("material")
+    g.add_argument("--rheology", choices=("water", "frictionless", "coulomb", "voellmy", "bingham", "herschel_bulkley"),
+                   help="default: the run's (recorded in the points' source), else water")
+    g.add_argument("--mu", type=float, help="Coulomb friction coefficient (coulomb, voellmy)")
+    g.add_argument("--tau-y", type=float, metavar="PA", help="yield stress (bingham, herschel_bulkley)")
+    g.add_argument("--viscosity", type=float, metavar="PA_S", help="dynamic viscosity (water)")
+    g.add_argument("--wave-speed", type=float, metavar="M_S", help="wave speed of the weakly compressible material")
+    g.add_argument("--law", metavar="NAME", help="any constitutive law of the installed KRATOS, e.g. HenckyMCPlastic3DLaw")
+    g.add_argument("--param", action="append", metavar="NAME=VALUE", help="law parameter (repeatable)")
+    g.add_argument("--materials", metavar="FILE.json", help='per material id: {"0": {"law": ..., "parameters": {...}}}')
+    g.add_argument("--no-kratos-check", action="store_true", help="write without checking the laws with KRATOS")
+    g = q.add_argument_group("time")
+    g.add_argument("--end-time", type=float, default=5.0, metavar="S", help="simulated time (default 5 s)")
+    g.add_argument("--time-step", type=float, metavar="S", help="default: CFL limit of the wave speed")
+    g.add_argument("--cfl", type=float, default=0.3, help="Courant number of the default time step (0.3)")
+    g.add_argument("--output-interval", type=float, metavar="S", help="ParaView output interval (default end/20)")
+    g.add_argument("--gravity", type=float, default=9.81, metavar="M_S2")
+    g = q.add_argument_group("output")
+    g.add_argument("-o", "--output", required=True, metavar="DECK/", help="deck folder")
+    g.add_argument("--json", action="store_true", help="print the manifest as JSON")
+    g.add_argument("-q", "--quiet", action="store_true")
+    q.set_defaults(func=cmd_kratos_deck)
+
+    q = sub.add_parser("kratos-run", help="run a KRATOS deck (child process): impact force, ParaView output",
+                       description=RUN_HELP, formatter_class=formatter)
+    q.add_argument("deck", metavar="DECK/")
+    q.add_argument("--end-time", type=float, metavar="S", help="replaces the deck's end time")
+    q.add_argument("--threads", type=int, metavar="N", help="OpenMP threads (default: OMP_NUM_THREADS, else 1)")
+    q.add_argument("--timeout", type=float, metavar="S", help="kill the run after this wall time")
+    q.add_argument("--no-plot", action="store_true", help="no force.png")
+    q.add_argument("--json", action="store_true", help="print the run summary as JSON")
+    q.add_argument("-q", "--quiet", action="store_true")
+    q.set_defaults(func=cmd_kratos_run)
