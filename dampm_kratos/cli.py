@@ -243,15 +243,18 @@ CONVERT_HELP = textwrap.dedent("""\
     """)
 
 INFO_HELP = textwrap.dedent("""\
-    Summary of any file dampm writes (particle files .h5/.json/.csv, ParaView .vtu, GeoTIFF rasters).
-    Totals are recomputed from the particles. With --json, one JSON object whose keys are a stable
-    interface: kind, count, total_mass [kg], total_volume [m3], momentum [kg m/s], centroid [m,
-    mass-weighted], bbox, crs, and for particles made from input data input_volume, input_mass and
-    errors (relative conservation errors).
+    Summary of any file dampm writes: particle files (.h5/.json/.csv, columns or 3D points),
+    checkpoints, run folders (their newest checkpoint and run.json), KRATOS decks, ParaView .vtu and
+    GeoTIFF rasters. Totals are recomputed from the particles. With --json, one JSON object whose keys
+    are a stable interface: kind, count, total_mass [kg], total_volume [m3], momentum [kg m/s],
+    centroid [m, mass-weighted], bbox, crs; for particles made from input data input_volume,
+    input_mass and errors (relative conservation errors); for checkpoints and run folders also time,
+    step, steps_total, ranks.
 
     examples:
       dampm info out/particles.h5
-      dampm info out/particles.h5 --json | python -c "import json,sys; print(json.load(sys.stdin)['total_mass'])"
+      dampm info runs/alr --json
+      dampm info runs/alr/checkpoints/ckpt_00001343.h5 --json | python -c "import json,sys; print(json.load(sys.stdin)['time'])"
     """)
 
 
