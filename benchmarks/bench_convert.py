@@ -133,7 +133,9 @@ def worker(args) -> None:
     cpu_s = time.process_time() - c0
     dec.barrier()
     total = time.perf_counter() - t0
-    per_rank = dec.gather({"rank": dec.rank, "cpu": cpu, "timings": rep["timings"], "cpu_s": cpu_s,
+    import resource
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    per_rank = dec.gather({"rank": dec.rank, "cpu": cpu, "timings": rep["timings"], "cpu_s": cpu_s, "peak_rss": rss,
                            "import_s": t_import, "warmup_s": t_warm, "prime_s": t_prime})
     if dec.rank == 0:
         size = out.stat().st_size
@@ -141,6 +143,7 @@ def worker(args) -> None:
         out.unlink()
         stages = {s: max(r["timings"][s] for r in per_rank) for s in STAGES}
         print(json.dumps({"total": total, **stages, "cpu_s": sum(r["cpu_s"] for r in per_rank),
+                          "peak_rss": max(r["peak_rss"] for r in per_rank),
                           "points": rep["points"], "columns": rep["columns_converted"],
                           "ranks": dec.size, "file_bytes": size, "hash": digest, "per_rank": per_rank,
                           "errors": rep["errors"], "numba_threads": int(numba.config.NUMBA_NUM_THREADS)}))
@@ -201,6 +204,41 @@ def busy_processes(limit=5.0) -> list[str]:
     return rows
 
 
+_WRITE_PROBE = r"""
+import os, sys, time, numpy as np
+cpu, path, off, nbytes = int(sys.argv[1]), sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
+os.sched_setaffinity(0, {cpu})
+buf = np.ones((8 << 20) // 8)
+fd = os.open(path, os.O_WRONLY | os.O_CREAT)
+t = time.perf_counter()
+for i in range(nbytes // buf.nbytes):
+    os.pwrite(fd, buf, off + i * buf.nbytes)
+print(time.perf_counter() - t)
+os.close(fd)
+"""
+
+
+def write_probe(folder: Path, reps: int = 3, nbytes: int = 640 << 20) -> dict:
+    """The kernel's share of the write, alone and on two CPUs: ``pwrite`` of ``nbytes`` (8 MB blocks) by one
+    process, by two processes at once into one file (disjoint halves, as two ranks do), and into two files."""
+    cpus = sorted(os.sched_getaffinity(0))
+    out = {"bytes_per_process": nbytes, "one": [], "two_same_file": [], "two_files": []}
+    for _ in range(reps):
+        for mode in ("one", "two_same_file", "two_files"):
+            n = 1 if mode == "one" else 2
+            paths = [folder / f".bench_convert_probe_{k if mode == 'two_files' else 0}.bin" for k in range(n)]
+            procs = [subprocess.Popen([sys.executable, "-c", _WRITE_PROBE, str(cpus[-1 - k % len(cpus)]), str(paths[k]),
+                                       str(k * nbytes if mode == "two_same_file" else 0), str(nbytes)],
+                                      stdout=subprocess.PIPE, text=True) for k in range(n)]
+            times = [float(p.communicate()[0]) for p in procs]
+            out[mode].append(max(times))
+            for p in set(paths):
+                p.unlink(missing_ok=True)
+    for mode in ("one", "two_same_file", "two_files"):
+        out[f"{mode}_median_s"] = statistics.median(out[mode])
+    return out
+
+
 def run_worker(ranks, dest, regime, args, columns) -> dict:
     env = {**os.environ, **SINGLE_THREAD_ENV}
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
@@ -229,7 +267,7 @@ def run_worker(ranks, dest, regime, args, columns) -> dict:
 
 
 def summarise(runs):
-    keys = ["total"] + STAGES + ["cpu_s"]
+    keys = ["total"] + STAGES + ["cpu_s", "peak_rss"]
     s = {k: statistics.median(r[k] for r in runs) for k in keys}
     s["min_total"] = min(r["total"] for r in runs)
     s["max_total"] = max(r["total"] for r in runs)
@@ -256,8 +294,11 @@ def markdown(res) -> str:
          f"KVM guest: {m['hypervisor']}; Linux {m['kernel']}; Python {m['python']}, numpy {m['numpy']}, "
          f"numba {m['numba']}, h5py {m['h5py']} (HDF5 {m['hdf5']})",
          f"- date: {m['date']}; reproduce: `{res['command']}`",
-         f"- output: {res['file_bytes'] / 1e9:.2f} GB HDF5 (128 B/point; acceleration and material as fill values), "
-         f"{156 * 1e7 / 1e9:.2f} GB of arrays in memory", ""]
+         f"- output: {res['file_bytes'] / 1e9:.2f} GB HDF5 (128 B/point; acceleration and material as fill values); "
+         f"each rank converts and writes blocks of {res['block_points']:,} points through reused buffers, so the "
+         f"peak RSS per rank stays at {min(s['peak_rss'] for s in res['configs'].values()) / 1e6:.0f}–"
+         f"{max(s['peak_rss'] for s in res['configs'].values()) / 1e6:.0f} MB (interpreter and libraries included; "
+         f"the primed runs' RSS includes their priming buffer)", ""]
     L.append("| ranks | destination | memory | read | convert | checks | write | **total** | min–max total | ns / point | CPU s (all ranks) | speed-up vs 1 rank | load avg before |")
     L.append("|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for key, s in res["configs"].items():
@@ -278,9 +319,19 @@ def markdown(res) -> str:
                  + ".")
     L.append(f"Identical particle datasets in every configuration (BLAKE2b of all datasets): "
              f"{'yes' if res['identical'] else 'NO'}.")
+    if res["speedup_stages"]:
+        L.append("")
+        L.append("Speed-up on 2 ranks by stage: " + "; ".join(
+            f"{k}: " + ", ".join(f"{st} {v:.2f}" for st, v in d.items()) for k, d in res["speedup_stages"].items()) + ".")
     L.append("")
     for line in res.get("notes", []):
         L.append(f"- {line}")
+    for d, w in res.get("write_probe", {}).items():
+        mb = w["bytes_per_process"] / 2**20
+        L.append(f"- write probe ({d}; `pwrite` of {mb:.0f} MB per process in 8 MB blocks, medians): one process "
+                 f"{w['one_median_s']:.3f} s; two at once into one file (disjoint halves, like two ranks) "
+                 f"{w['two_same_file_median_s']:.3f} s; two at once into two files {w['two_files_median_s']:.3f} s "
+                 f"(perfect scaling: {w['one_median_s']:.3f} s)")
     L.append("- raw data: `benchmarks/results/convert.json`.")
     return "\n".join(L) + "\n"
 
@@ -328,7 +379,8 @@ def main(argv=None):
     make_columns(columns)
     print(f"columns: {columns} ({time.perf_counter() - t0:.1f} s)", flush=True)
     command = " ".join([".venv/bin/python benchmarks/bench_convert.py"] + list(sys.argv[1:] if argv is None else argv))
-    res = {"command": command, "machine": machine_info(), "reps": args.reps, "settle_s": args.settle,
+    from dampm_kratos.convert.distributed import BLOCK_POINTS
+    res = {"command": command, "machine": machine_info(), "block_points": BLOCK_POINTS, "reps": args.reps, "settle_s": args.settle,
            "target": TARGET, "spacing_z": SPACING_Z, "columns": N_COLUMNS, "configs": {}, "runs": {}}
     t_start = time.perf_counter()
     for regime in [r.strip() for r in args.regimes.split(",") if r.strip()]:
@@ -345,12 +397,15 @@ def main(argv=None):
                 res["runs"][key] = runs
                 res["configs"][key] = summarise(runs)
                 res["file_bytes"] = runs[0]["file_bytes"]
-    res["speedup"] = {}
+    res["write_probe"] = {d: write_probe(args.shm if d == "shm" else args.disk)
+                          for d in [d.strip() for d in args.dests.split(",") if d.strip()]}
+    res["speedup"], res["speedup_stages"] = {}, {}
     for key, s in res["configs"].items():
         ranks, dest, regime = key.split("/")
         one = res["configs"].get(f"1/{dest}/{regime}")
         if ranks != "1" and one:
             res["speedup"][f"{dest}/{regime}"] = one["total"] / s["total"]
+            res["speedup_stages"][f"{dest}/{regime}"] = {k: one[k] / s[k] for k in STAGES if s[k] > 0}
     hashes = {h for s in res["configs"].values() for h in s["hashes"]}
     res["identical"] = len(hashes) <= 1
     res["elapsed_s"] = time.perf_counter() - t_start
@@ -359,6 +414,11 @@ def main(argv=None):
         "`busy_before` per run in the JSON) takes from them",
         "*read* includes reading the 10⁵ columns (every rank reads them, ≈ 10 MB) and generating the terrain; "
         "*write* goes to the page cache (disk) or RAM (shm), never fsync'd",
+        "*write* is the kernel copying 1.28 GB into page-cache pages (allocating them); two ranks writing into "
+        "the one output file share that work and the file's inode lock, so it scales worse than *convert* and "
+        "*checks*; on a KVM guest it also carries host faults for memory the guest had given back (*vm_cold*)",
+        "the load average of the machine before each run is in the table: other processes on the 2 vCPUs take "
+        "CPU from the two-rank runs first",
     ]
     if not args.no_write_results:
         RESULTS.mkdir(parents=True, exist_ok=True)

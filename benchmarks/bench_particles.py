@@ -407,7 +407,8 @@ def markdown(result: dict, command: str) -> str:
              "Figure 8 of the paper reproduced: Section 4.1 case (Ψ = the whole 100 × 100 m image, thickness "
              "h = 1 + 2 exp(−((x−50)² + (y−50)²)/150) as a 100 × 100 nodal image, bilinearly interpolated "
              "at the particles), lattice sampling, HDF5 output, one core (`NUMBA_NUM_THREADS=1`, "
-             f"`OMP_NUM_THREADS=1`, pinned to CPU {result['cpu']}). Each N: {result['reps']} fresh processes, "
+             "`OMP_NUM_THREADS=1`" + (f", pinned to CPU {result['cpu']}" if result["cpu"] is not None else "")
+             + f"). Each N: {result['reps']} fresh processes, "
              "each after an untimed warm-up run; medians. Times in seconds.", "",
              f"- machine: {m['cpu_model']} (model name in /proc/cpuinfo), {m['logical_cpus']} logical CPUs, "
              f"{(m['mem_total_bytes'] or 0) / 2**30:.0f} GiB, KVM guest: {m['hypervisor']}; Linux {m['kernel']}; "
@@ -516,7 +517,8 @@ def main(argv=None):
     ap.add_argument("--settle", type=float, default=6.0, help="seconds to wait before a VM-cold worker")
     ap.add_argument("--disk", type=Path, default=HERE / "out", help="disk folder for the HDF5 write")
     ap.add_argument("--shm", type=Path, default=Path("/dev/shm"), help="RAM folder for the HDF5 write")
-    ap.add_argument("--cpu", type=int, default=None, help="pin the workers to this CPU (default: the last one)")
+    ap.add_argument("--cpu", type=int, default=None,
+                    help="pin the workers to this CPU (default: not pinned; they are single-threaded anyway)")
     ap.add_argument("--no-warm-pass", action="store_true", help="skip the second run in the same process")
     ap.add_argument("--worker", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--warm-pass", action="store_true", help=argparse.SUPPRESS)
@@ -530,8 +532,6 @@ def main(argv=None):
 
     for k, v in SINGLE_THREAD_ENV.items():
         os.environ.setdefault(k, v)
-    if args.cpu is None:
-        args.cpu = sorted(os.sched_getaffinity(0))[-1]
     args.disk.mkdir(parents=True, exist_ok=True)
     ns = args.ns or (NS_QUICK if args.quick else NS_FULL)
     configs = [c.strip() for c in args.configs.split(",") if c.strip()]

@@ -397,6 +397,30 @@ def test_ranks_give_identical_datasets(colfile, tmp_path):
             assert np.array_equal(out[n][k], out[1][k]), f"{k} differs on {n} ranks"
 
 
+def test_block_bounds_cover_the_columns_in_order():
+    from dampm_kratos.convert.distributed import block_bounds
+    counts = np.array([3, 50, 1, 1, 1, 7, 200, 2, 2])
+    b = block_bounds(counts, 10)
+    assert b[0] == 0 and b[-1] == len(counts) and np.all(np.diff(b) >= 1)
+    sizes = [counts[b[i]:b[i + 1]].sum() for i in range(len(b) - 1)]
+    assert all(s <= 10 or b[i + 1] - b[i] == 1 for i, s in enumerate(sizes))   # a big column is a block alone
+    assert block_bounds(np.zeros(0, np.int64), 10).tolist() == [0]
+
+
+def test_datasets_do_not_depend_on_the_block_size(colfile, tmp_path, monkeypatch):
+    import dampm_kratos.convert.pipeline as pipeline
+    out = {}
+    for bp in (997, 1 << 16, 1 << 30):
+        monkeypatch.setattr(pipeline, "BLOCK_POINTS", bp)
+        rep = run_convert(colfile, tmp_path / f"p{bp}.h5", ConvertOptions(0.05, profile="bagnold",
+                                                                       vertical_velocity="terrain"))
+        out[bp] = points_datasets(tmp_path / f"p{bp}.h5")
+        assert rep["errors"]["mass"] < 1e-13 and rep["errors"]["momentum_x"] < 1e-13
+    for bp in (997, 1 << 30):
+        for k in out[1 << 16]:
+            assert np.array_equal(out[bp][k], out[1 << 16][k]), k
+
+
 # --- (f) bad input ---------------------------------------------------------------------------------------
 
 @pytest.fixture(scope="module")

@@ -73,6 +73,19 @@ def read_mdpa_nodes(path):
 
 # --- the deck's files -----------------------------------------------------------------------------
 
+@pytest.mark.parametrize("cmd, expect", [
+    ("kratos-deck", ["examples:", "dampm kratos-deck points.h5 --dtm", "L:x=X,y=Y,height=H", "exit codes:"]),
+    ("kratos-run", ["examples:", "dampm kratos-run deck/", "OMP_NUM_THREADS", "summary.json", "exit codes:"]),
+])
+def test_help_shows_examples(cmd, expect, capsys):
+    with pytest.raises(SystemExit) as e:
+        main([cmd, "--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    for x in expect:
+        assert x in out, x
+
+
 def test_cli_writes_a_complete_deck_with_headers_and_manifest(inputs, capsys):
     rc = deck_cli(inputs["points"], "--dtm", inputs["dtm"], "--barrier", inputs["wall"], "--cell", 0.5,
                   "--rheology", "water", "--end-time", 1.0, "-o", "deck", "--json")
@@ -146,13 +159,13 @@ def test_body_elements_are_cubes_of_the_point_volumes_in_state_order(inputs):
     assert len(elems) == len(st)
     assert [e[0] for e in elems] == list(range(1, len(st) + 1))
     xyz = np.array([[nodes[n] for n in e[2:]] for e in elems])  # (n, 8, 3)
-    np.testing.assert_allclose(xyz.mean(axis=1), st["position_local"], atol=1e-7)
+    local = st["position"] - [man["origin"][0], man["origin"][1], 0.0]
+    np.testing.assert_allclose(xyz.mean(axis=1), local, atol=1e-7)
     side = xyz[:, 6] - xyz[:, 0]
     np.testing.assert_allclose(side.prod(axis=1), st["volume"], rtol=1e-6)
     # lower face counter-clockwise from above, then the upper face
     assert (xyz[:, 1, 0] > xyz[:, 0, 0]).all() and (xyz[:, 2, 1] > xyz[:, 1, 1]).all()
     assert (xyz[:, 4, 2] > xyz[:, 0, 2]).all()
-    np.testing.assert_allclose(st["position_local"][:, :2] + man["origin"], st["position"][:, :2], atol=1e-9)
     # state rows are the input points, sorted by id, with their velocity and mass
     p = inputs["parts"]
     order = np.argsort(p["id"])
@@ -353,6 +366,21 @@ def test_materials_of_different_density_get_their_own_parts(tmp_path):
     for k, p in enumerate(man["parts"]):
         sel = st["part"] == k
         np.testing.assert_allclose(st["mass"][sel] / st["volume"][sel], p["density"], rtol=1e-12)
+
+
+def test_rheology_of_the_run_is_used_by_default(tmp_path):
+    parts, terrain, barrier = block_case()
+    parts.attrs["config"] = {"rheology": {"model": "voellmy", "mu": 0.155, "xi": 4000.0}}
+    man = write_deck(parts, terrain, barrier, tmp_path / "deck", DeckOptions(cell=0.5))
+    assert man["rheology"]["source"] == "points' source run"
+    p = man["parts"][0]
+    assert p["law"] == "HenckyMCPlastic3DLaw"
+    assert math.isclose(p["parameters"]["INTERNAL_FRICTION_ANGLE"], math.atan(0.155))
+    assert any("Voellmy" in n for n in p["notes"])
+    parts.attrs.pop("config")
+    man = write_deck(parts, terrain, barrier, tmp_path / "deck2", DeckOptions(cell=0.5))
+    assert man["parts"][0]["law"] == "DispNewtonianFluid3DLaw"
+    assert any("no rheology recorded" in w for w in man["warnings"])
 
 
 def test_bingham_and_user_law_override(tmp_path):

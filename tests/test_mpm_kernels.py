@@ -280,5 +280,11 @@ def test_g2p_uniform_field_is_exact(order):
     pos, vel, area, _, _ = _g2p(mpm.g2p, s, nodes, dt=dt, flip=0.7, k_act=-1.0, k_pass=-1.0, interleaved=False)
     assert np.allclose(pos[:, 0], s.pos[:, 0] + dt * (vx - 0.5 * ax * dt), rtol=0, atol=1e-12)
     assert np.allclose(pos[:, 1], s.pos[:, 1] + dt * (vy - 0.5 * ay * dt), rtol=0, atol=1e-12)
-    assert np.allclose(vel[:, 0], 0.7 * (s.vel[:, 0] + ax * dt) + 0.3 * vx, rtol=1e-13)
+    # the velocity is then rescaled to keep its surface-tangent speed on the terrain under the new position
+    X0, Y0 = s.gx0 - s.i0 * s.dx, s.gy0 - s.j0 * s.dy
+    u = np.column_stack([0.7 * (s.vel[:, 0] + ax * dt) + 0.3 * vx, 0.7 * (s.vel[:, 1] + ay * dt) + 0.3 * vy])
+    f = mpm._reprojection_factor(u, mpm._grad_bilinear_reference(s.dzdx, s.dzdy, s.pos, X0, Y0, s.dx, s.dy),
+                                 mpm._grad_bilinear_reference(s.dzdx, s.dzdy, pos, X0, Y0, s.dx, s.dy))
+    assert np.allclose(vel[:, 0], f * u[:, 0], rtol=1e-12)
+    assert np.allclose(vel[:, 1], f * u[:, 1], rtol=1e-12)
     assert np.allclose(area, s.area, rtol=1e-13)

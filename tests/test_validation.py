@@ -409,10 +409,10 @@ def energy_line_case(theta_deg=15.0, mu_deg=8.0, *, dx=1.0, curvature=False, t_m
 def test_energy_line_travel_angle():
     r = energy_line_case()
     assert r["stopped"]
-    # measured: 8.246° against atan μ = 8°; the point mass that loses its slope-normal speed at the break in
-    # slope stops at 8.260°
-    assert abs(r["alpha"] - r["alpha_energy_line"]) < 0.5
-    assert abs(r["alpha"] - r["alpha_point_mass"]) < 0.1
+    # measured: 7.994° against atan μ = 8°. The speed-preserving reprojection keeps the surface-tangent
+    # speed through the break in slope, so the block follows the energy line (a scheme that kept only the
+    # horizontal velocity would stop at the point-mass value with the loss, 8.260°)
+    assert abs(r["alpha"] - r["alpha_energy_line"]) < 0.1, r["alpha"]
 
 
 # --- (f) the paper's Section 4.4.1 analogue -----------------------------------------------------------------
@@ -463,17 +463,19 @@ def sliding_column_case(*, curvature=True, dx=0.25, ppc=4, T=4.0, h0=2.0, flip=0
 def test_sliding_column_energy():
     r = sliding_column_case()
     assert r["outflow"] == 0.0 and r["on_flat"] > 0.9
-    # measured at 4 s (93 % of the mass on the flat): 6.600 m/s against 6.691 m/s (−1.4 %); the paper
+    # measured at 4 s (93 % of the mass on the flat): −1.3 % against the energy-conservation speed; the paper
     # reports about 6.8 m/s for its geometry
     assert abs(r["ratio"] - 1) < 0.02, r["ratio"]
 
 
 @pytest.mark.slow
-def test_sliding_column_needs_curvature():
-    """Without the centrifugal term the horizontal velocity is kept across the break in slope and the
-    slope-normal part of the speed is lost (sin²18° = 9.5 % of the kinetic energy)."""
-    r = sliding_column_case(curvature=False, ppc=2)
-    assert r["ratio"] < 0.96, r["ratio"]
+def test_sliding_column_without_curvature():
+    """The speed through the break in slope comes from the reprojection, not from the centrifugal term
+    (which only adds to the basal normal stress): frictionless, the result is the same without it."""
+    r0 = sliding_column_case(curvature=False)
+    r1 = sliding_column_case(curvature=True)
+    assert abs(r0["ratio"] - 1) < 0.02, r0["ratio"]
+    assert r0["ratio"] == pytest.approx(r1["ratio"], rel=1e-12)
 
 
 # --- (g) conservation ---------------------------------------------------------------------------------------

@@ -239,7 +239,8 @@ def markdown(res) -> str:
              "hx_columnwise_small_hz": f"h_x ∈ [{min(HX_SMALL)}, {max(HX_SMALL)}], h_z = {HZ_SMALL:g}, column-wise"}
     for k, name in names.items():
         d = o[k]
-        cells = [f"{d[q]:.2f}" if q in d else "–" for q in ("e_m", "e_mv", "mass_rel_error", "momentum_rel_error")]
+        cells = [f"{(0.0 if abs(d[q]) < 5e-3 else d[q]):.2f}" if q in d else "–"
+                 for q in ("e_m", "e_mv", "mass_rel_error", "momentum_rel_error")]
         L.append(f"| {name} | " + " | ".join(cells) + " |")
     L.append("")
     L.append("A relative error that does not depend on h_z (the conversion conserves the columns' totals to "

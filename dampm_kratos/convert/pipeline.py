@@ -223,6 +223,9 @@ def run_convert(inp, output, opts: ConvertOptions, *, region=None, drop_nonfinit
             start += k
     except OSError as exc:
         err = exc
+    except BaseException:
+        tmp.unlink(missing_ok=True)     # no half-written file left behind (other ranks are aborted)
+        raise
     finally:
         if fd is not None:
             os.close(fd)

@@ -18,7 +18,9 @@ which tapers to zero across the margin of the flow and would put a full cell's d
 The nodal update adds gravity along the terrain, projects the force onto the surface constraint
 and applies the basal resistance implicitly (it never reverses the velocity). G2P blends PIC and FLIP,
 moves the particle with the mean of the old and new grid velocities (second order in time for a
-smooth acceleration) and updates ``A`` with ``det(I + dt ∇v)``.
+smooth acceleration), rescales its horizontal velocity so that its surface-tangent speed is kept
+when the slope under it changes (reprojection onto the new tangent plane; exact on planes, where it
+is 1) and updates ``A`` with ``det(I + dt ∇v)``.
 """
 from __future__ import annotations
 
@@ -160,8 +162,8 @@ def grid_update_reference(grid_mass, grid_px, grid_py, grid_fx, grid_fy, grid_vo
             ax = grid_fx[j, i] / m
             ay = grid_fy[j, i] / m
             adz = ax * sx + ay * sy
-            ax = ax - (adz + gn) * sx * inv
-            ay = ay - (adz + gn) * sy * inv
+            ax = ax - (adz + g) * sx * inv
+            ay = ay - (adz + g) * sy * inv
             ux = vx0 + dt * ax
             uy = vy0 + dt * ay
             if model != FRICTIONLESS:
@@ -221,7 +223,11 @@ def g2p_reference(pos, vel, volume, area, height, stress, dzdx, dzdy, gvx, gvy, 
             sl[:, 0] += w * dzdx[j0 + j, i0 + i]
             sl[:, 1] += w * dzdy[j0 + j, i0 + i]
     vel[:] = flip * (vel + dv) + (1 - flip) * v_pic
+    X0, Y0 = gx0 - i0 * dx, gy0 - j0 * dy
+    go = _grad_bilinear_reference(dzdx, dzdy, pos, X0, Y0, dx, dy)
     pos += dt * (v_pic - 0.5 * dv)      # trapezoidal in time: exact for a uniform acceleration
+    gn = _grad_bilinear_reference(dzdx, dzdy, pos, X0, Y0, dx, dy)
+    vel *= _reprojection_factor(vel, go, gn)[:, None]
     J = (1 + dt * L[:, 0, 0]) * (1 + dt * L[:, 1, 1]) - dt * dt * L[:, 0, 1] * L[:, 1, 0]
     area *= J
     height[:] = volume / area
@@ -234,6 +240,23 @@ def g2p_reference(pos, vel, volume, area, height, stress, dzdx, dzdy, gvx, gvy, 
     stress[:, 0] = -P
     stress[:, 1] = -P
     stress[:, 2] = 0.0
+
+
+def _grad_bilinear_reference(dzdx, dzdy, pos, X0, Y0, dx, dy):
+    """∇Z at points by the bilinear basis of the global DTM grid (origin ``X0, Y0``), shape (n, 2)."""
+    from .interp import bilinear_reference
+    return np.column_stack([bilinear_reference(dzdx, pos[:, 0], pos[:, 1], x0=X0, y0=Y0, dx=dx, dy=dy),
+                            bilinear_reference(dzdy, pos[:, 0], pos[:, 1], x0=X0, y0=Y0, dx=dx, dy=dy)])
+
+
+def _reprojection_factor(vel, g_old, g_new):
+    """Factor on the horizontal velocity that keeps the surface-tangent (3D) speed when a particle moves
+    from a point of terrain gradient ``g_old`` to one of ``g_new``: ``sqrt((1 + (û·g_old)²) / (1 + (û·g_new)²))``."""
+    s2 = vel[:, 0] ** 2 + vel[:, 1] ** 2
+    safe = np.where(s2 > 0, s2, 1.0)
+    ao = (vel[:, 0] * g_old[:, 0] + vel[:, 1] * g_old[:, 1]) ** 2 / safe
+    an = (vel[:, 0] * g_new[:, 0] + vel[:, 1] * g_new[:, 1]) ** 2 / safe
+    return np.where(s2 > 0, np.sqrt((1 + ao) / (1 + an)), 1.0)
 
 
 def stress_reference(pos, height, stress, dzdx, dzdy, *, gx0, gy0, dx, dy, j0, i0, order, rho, g, k_earth):
@@ -257,6 +280,23 @@ def stress_reference(pos, height, stress, dzdx, dzdy, *, gx0, gy0, dx, dy, j0, i
 # --------------------------------------------------------------------------------------------------
 if numba is not None:
     _resist_nb = numba.njit(cache=True, inline="always")(_resist)
+
+    @numba.njit(cache=True, inline="always")
+    def _grad_bl(dzdx, dzdy, x, y, X0, Y0, dx, dy):
+        ny, nx = dzdx.shape
+        fx = min(max((x - X0) / dx, 0.0), nx - 1.0)
+        fy = min(max((y - Y0) / dy, 0.0), ny - 1.0)
+        i = min(int(fx), nx - 2)
+        j = min(int(fy), ny - 2)
+        tx = fx - i
+        ty = fy - j
+        w00 = (1 - tx) * (1 - ty)
+        w10 = tx * (1 - ty)
+        w01 = (1 - tx) * ty
+        w11 = tx * ty
+        gx = w00 * dzdx[j, i] + w10 * dzdx[j, i + 1] + w01 * dzdx[j + 1, i] + w11 * dzdx[j + 1, i + 1]
+        gy = w00 * dzdy[j, i] + w10 * dzdy[j, i + 1] + w01 * dzdy[j + 1, i] + w11 * dzdy[j + 1, i + 1]
+        return gx, gy
 
     @numba.njit(cache=True, inline="always")
     def _w1(f):
@@ -375,8 +415,8 @@ if numba is not None:
                 ax = grid_fx[j, i] / m
                 ay = grid_fy[j, i] / m
                 adz = ax * sx + ay * sy
-                ax = ax - (adz + gn) * sx * inv
-                ay = ay - (adz + gn) * sy * inv
+                ax = ax - (adz + g) * sx * inv
+                ay = ay - (adz + g) * sy * inv
                 ux = vx0 + dt * ax
                 uy = vy0 + dt * ay
                 if model != FRICTIONLESS:
@@ -445,10 +485,24 @@ if numba is not None:
                     l11 += vy * gwy
                     slx += w * dzdx[j0 + j, i0 + i]
                     sly += w * dzdy[j0 + j, i0 + i]
-            vel[p, 0] = flip * (vel[p, 0] + dvx) + (1.0 - flip) * vpx
-            vel[p, 1] = flip * (vel[p, 1] + dvy) + (1.0 - flip) * vpy
+            ux = flip * (vel[p, 0] + dvx) + (1.0 - flip) * vpx
+            uy = flip * (vel[p, 1] + dvy) + (1.0 - flip) * vpy
+            X0 = gx0 - i0 * dx
+            Y0 = gy0 - j0 * dy
+            gox, goy = _grad_bl(dzdx, dzdy, pos[p, 0], pos[p, 1], X0, Y0, dx, dy)
             pos[p, 0] += dt * (vpx - 0.5 * dvx)
             pos[p, 1] += dt * (vpy - 0.5 * dvy)
+            # keep the surface-tangent speed across the change of slope (reprojection)
+            s2 = ux * ux + uy * uy
+            if s2 > 0.0:
+                gnx, gny = _grad_bl(dzdx, dzdy, pos[p, 0], pos[p, 1], X0, Y0, dx, dy)
+                ao = (ux * gox + uy * goy) ** 2 / s2
+                an = (ux * gnx + uy * gny) ** 2 / s2
+                f = math.sqrt((1.0 + ao) / (1.0 + an))
+                ux *= f
+                uy *= f
+            vel[p, 0] = ux
+            vel[p, 1] = uy
             J = (1.0 + dt * l00) * (1.0 + dt * l11) - dt * dt * l01 * l10
             a = area[p] * J
             area[p] = a
@@ -510,10 +564,24 @@ if numba is not None:
                     l11 += vy * gwy
                     slx += w * dzdx[j0 + j, i0 + i]
                     sly += w * dzdy[j0 + j, i0 + i]
-            vel[p, 0] = flip * (vel[p, 0] + dvx) + (1.0 - flip) * vpx
-            vel[p, 1] = flip * (vel[p, 1] + dvy) + (1.0 - flip) * vpy
+            ux = flip * (vel[p, 0] + dvx) + (1.0 - flip) * vpx
+            uy = flip * (vel[p, 1] + dvy) + (1.0 - flip) * vpy
+            X0 = gx0 - i0 * dx
+            Y0 = gy0 - j0 * dy
+            gox, goy = _grad_bl(dzdx, dzdy, pos[p, 0], pos[p, 1], X0, Y0, dx, dy)
             pos[p, 0] += dt * (vpx - 0.5 * dvx)
             pos[p, 1] += dt * (vpy - 0.5 * dvy)
+            # keep the surface-tangent speed across the change of slope (reprojection)
+            s2 = ux * ux + uy * uy
+            if s2 > 0.0:
+                gnx, gny = _grad_bl(dzdx, dzdy, pos[p, 0], pos[p, 1], X0, Y0, dx, dy)
+                ao = (ux * gox + uy * goy) ** 2 / s2
+                an = (ux * gnx + uy * gny) ** 2 / s2
+                f = math.sqrt((1.0 + ao) / (1.0 + an))
+                ux *= f
+                uy *= f
+            vel[p, 0] = ux
+            vel[p, 1] = uy
             J = (1.0 + dt * l00) * (1.0 + dt * l11) - dt * dt * l01 * l10
             a = area[p] * J
             area[p] = a

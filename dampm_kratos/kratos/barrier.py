@@ -335,13 +335,12 @@ def surface_mesh(barrier: Barrier, ground, spacing: float):
                 inner = inner[keep]
             xy = np.vstack([bnd, inner])
             tri = shapely.delaunay_triangles(shapely.MultiPoint(xy))
-            tris = []
             lookup = {tuple(np.round(c, 9)): i for i, c in enumerate(xy)}
-            for t in tri.geoms:
-                c = np.asarray(t.exterior.coords)[:3]
-                if not poly.buffer(1e-6).contains(t.centroid):
-                    continue
-                tris.append([lookup[tuple(np.round(v, 9))] for v in c])
+            tri_geoms = np.asarray(tri.geoms)
+            cen = shapely.centroid(tri_geoms)
+            keep = shapely.contains_xy(poly.buffer(1e-6), shapely.get_x(cen), shapely.get_y(cen))
+            corners = shapely.get_coordinates(tri_geoms[keep]).reshape(-1, 4, 2)[:, :3]
+            tris = [[lookup[tuple(np.round(v, 9))] for v in c] for c in corners]
             g = ground(xy[:, 0], xy[:, 1])
             top = p.top(xy[:, 0], xy[:, 1], ground)
             top = np.where(np.isfinite(top), np.maximum(top, g), g)

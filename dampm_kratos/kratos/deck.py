@@ -8,7 +8,7 @@
     grid.mdpa                  terrain-following Element3D8N grid with node sub-model-parts
                                ground, barrier, walls_x, walls_y
     state/points.npy           per-point state in body-element order (id, position, velocity, mass,
-                               volume, stress, material, part), read by the set_material_point_state process
+                               volume, material, part), read by the set_material_point_state process
     state/grid.json, grid_ground.npy, *_nodes.npy, barrier_solid_elements.npy
     barrier.vtu                the barrier's surface (ParaView); barrier_solid.vtu its solid grid cells;
                                barrier.geojson its plan-view footprint
@@ -34,9 +34,9 @@ from ..errors import InputError
 from .grid import TerrainGrid
 
 DECK_VERSION = 1
-STATE_DTYPE = np.dtype([("id", "i8"), ("position", "f8", 3), ("position_local", "f8", 3), ("velocity", "f8", 3),
-                        ("mass", "f8"), ("volume", "f8"), ("stress", "f8", 6), ("material", "i4"), ("part", "i4"),
-                        ("column", "i8")])
+#: per-point state the processes read (80 bytes a point); local position = position - (origin_x, origin_y, 0)
+STATE_DTYPE = np.dtype([("id", "i8"), ("position", "f8", 3), ("velocity", "f8", 3), ("mass", "f8"), ("volume", "f8"),
+                        ("material", "i4"), ("part", "i4")])
 DECK_FILES = ("ProjectParameters.json", "materials.json", "body.mdpa", "grid.mdpa", "state/points.npy",
               "state/grid.json", "state/grid_ground.npy", "state/ground_nodes.npy", "state/barrier_nodes.npy",
               "state/walls_x_nodes.npy", "state/walls_y_nodes.npy", "state/barrier_solid_elements.npy",
@@ -81,6 +81,8 @@ class DeckOptions:
         Drop material points inside the barrier at the start (reported) instead of refusing.
     barrier_height, barrier_thickness, barrier_slope : float, m, m, degrees
         Override the attributes of a barrier file (or complete an L-shape spec).
+    max_cells : int
+        Refuse a grid of more cells (a run-up estimate from wrong speeds would otherwise fill the disk).
     check_kratos : bool
         Check the laws and parameters with the installed KRATOS (needs KRATOS).
     decimals : int
@@ -111,6 +113,7 @@ class DeckOptions:
     barrier_height: float | None = None
     barrier_thickness: float | None = None
     barrier_slope: float | None = None
+    max_cells: int = 20_000_000
 
     def check(self):
         def pos(name, v, allow_none=True):
@@ -180,6 +183,8 @@ def rheology_of_points(parts) -> dict | None:
     if isinstance(cfg, dict) and isinstance(cfg.get("rheology"), dict):
         return dict(cfg["rheology"])
     src = parts.attrs.get("source")
+    if src and not Path(src).exists() and parts.attrs.get("_file"):
+        src = str(Path(parts.attrs["_file"]).parent / src)  # a path relative to the points file
     if src and Path(src).exists():
         try:
             from ..io.particle_files import open_h5, root_attrs
@@ -282,6 +287,7 @@ def write_deck(points, terrain, barrier, out_dir, options: DeckOptions | None = 
     if isinstance(points, (str, Path)):
         ppath = Path(points)
         parts = read_h5(ppath, kind="points3d")
+        parts.attrs["_file"] = str(ppath)
         inputs["points"] = {"path": str(points), "sha256": sha256_file(ppath)}
     else:
         parts, ppath = points, None
@@ -336,8 +342,6 @@ def write_deck(points, terrain, barrier, out_dir, options: DeckOptions | None = 
     vol = parts["volume"][order]
     ids = parts["id"][order]
     mat = parts["material"][order]
-    stress = parts["stress"][order]
-    column = parts["column"][order]
     size = np.cbrt(vol)
     speed = np.linalg.norm(vel, axis=1)
     vmax = float(speed.max())
@@ -348,6 +352,9 @@ def write_deck(points, terrain, barrier, out_dir, options: DeckOptions | None = 
         raise InputError(f"{int(outside_dtm.sum())} points lie outside the DTM {[round(v, 2) for v in fp_t]}",
                          field="--dtm", fix="give the DTM the points were made on")
     h_flow = float(np.max(pos[:, 2] - zg_p + 0.5 * size))
+    if vmax > 100.0:
+        warnings_.append(f"the points move at up to {vmax:.4g} m/s; speeds above 100 m/s are not physical for "
+                         "mass flows (check the run the points came from)")
     g = opts.gravity
     runup_base = h_flow + vmax ** 2 / (2 * g)
     runup = opts.runup_factor * runup_base
@@ -452,6 +459,12 @@ def write_deck(points, terrain, barrier, out_dir, options: DeckOptions | None = 
     else:
         height = max(runup, h_flow + 2 * dz)
     nz = max(2, int(math.ceil(height / dz - 1e-9)))
+    if nx * ny * nz > opts.max_cells:
+        raise InputError(f"the grid would have {nx} x {ny} x {nz} = {nx * ny * nz:,} cells (plan cell {h:g} m, "
+                         f"{height:.4g} m high: run-up estimate {runup:.4g} m from h {h_flow:.3g} m and v {vmax:.4g} m/s), "
+                         f"more than max_cells {opts.max_cells:,}", field="--grid-height",
+                         fix="give a coarser --cell, a smaller --region or a lower --grid-height "
+                             "(and check the points' speeds)")
     grid = TerrainGrid(x0l, y0l, h, dz, nx, ny, nz, zb, origin)
 
     # --- fixed node sets
@@ -518,7 +531,7 @@ def write_deck(points, terrain, barrier, out_dir, options: DeckOptions | None = 
             removed = {"count": int(inside.sum()), "mass": m_in, "ids": ids[inside][:1000].tolist()}
             keep = ~inside
             pos, vel, mass, vol, ids, mat = pos[keep], vel[keep], mass[keep], vol[keep], ids[keep], mat[keep]
-            stress, column, size, lx, ly = stress[keep], column[keep], size[keep], lx[keep], ly[keep]
+            size, lx, ly = size[keep], lx[keep], ly[keep]
             warnings_.append(f"removed {removed['count']} points ({m_in:.6g} kg) inside the barrier")
     n = len(ids)
     if n == 0:
@@ -590,7 +603,7 @@ def write_deck(points, terrain, barrier, out_dir, options: DeckOptions | None = 
     if len(ukeys) > 1:  # ids are sorted: a stable sort by part gives (part, id) order
         order = np.argsort(part, kind="stable")
         pos, vel, mass, vol, ids, mat = pos[order], vel[order], mass[order], vol[order], ids[order], mat[order]
-        stress, column, size, part = stress[order], column[order], size[order], part[order]
+        size, part = size[order], part[order]
 
     lap("materials")
     # --- time
@@ -629,9 +642,8 @@ def write_deck(points, terrain, barrier, out_dir, options: DeckOptions | None = 
     _write_json(out_dir / "materials.json", mats)
     state = np.zeros(n, STATE_DTYPE)
     state["id"], state["position"], state["velocity"] = ids, pos, vel
-    state["position_local"] = np.column_stack([pos[:, 0] - origin[0], pos[:, 1] - origin[1], pos[:, 2]])
-    state["mass"], state["volume"], state["stress"] = mass, vol, stress
-    state["material"], state["part"], state["column"] = mat, part, column
+    state["mass"], state["volume"] = mass, vol
+    state["material"], state["part"] = mat, part
     hashes["state/points.npy"] = _save_npy(out_dir / "state" / "points.npy", state)
     del state
     hashes["state/grid_ground.npy"] = _save_npy(out_dir / "state" / "grid_ground.npy", grid.zb)

@@ -166,8 +166,8 @@ def run_deck(deck, end_time: float | None = None, *, threads: int | None = None,
                     last_report = now
                     ls = _last_step(log)
                     if ls:
-                        step, t, npts = ls
-                        frac = t / t_end if t_end else 0.0
+                        step, t, npts = ls[:3]
+                        frac = min(1.0, t / t_end) if t_end else 0.0
                         eta = (now - t0) * (1 - frac) / frac if frac > 0 else float("nan")
                         say(f"  step {step}/{steps_total}  t = {t:.4g} s  ({100 * frac:.0f} %)  points {npts}  "
                             f"elapsed {now - t0:.0f} s, about {eta:.0f} s left")

@@ -41,6 +41,15 @@ def load_points(deck=".") -> np.ndarray:
     return np.load(Path(deck) / "state" / "points.npy")
 
 
+def local_positions(state, grid) -> np.ndarray:
+    """Deck (local) coordinates of the state's points: map x, y minus the grid's origin (as the deck
+    writer computes them for the body elements)."""
+    pos = np.array(state["position"], dtype=np.float64)
+    pos[:, 0] -= grid.origin[0]
+    pos[:, 1] -= grid.origin[1]
+    return pos
+
+
 class PointTracker:
     """Maps the material-point elements to rows of ``state/points.npy``.
 
@@ -68,4 +77,5 @@ def params_dict(settings) -> dict:
     return json.loads(settings.WriteJsonString())
 
 
-__all__ = ["KM", "MPM", "gauss", "element_ids", "load_grid", "load_points", "PointTracker", "params_dict"]
+__all__ = ["KM", "MPM", "gauss", "element_ids", "load_grid", "load_points", "local_positions", "PointTracker",
+           "params_dict"]

@@ -7,14 +7,15 @@ material point (by element id) from row k of ``state/points.npy``. It first chec
 positions are the body-element centroids the deck wrote (to ``tolerance``), so a changed generation
 order in KRATOS is caught instead of silently mixing up the points.
 
-Parameters: ``model_part_name`` (``MPM_Material``), ``state_file`` (``state/points.npy``),
-``tolerance`` [m] (1e-5).
+Parameters: ``model_part_name`` (``MPM_Material``), ``deck_folder`` ("."), ``state_file``
+(``state/points.npy``), ``tolerance`` [m] (1e-5). Positions in the state are map coordinates; the deck's
+are local (minus the grid's origin, ``state/grid.json``).
 """
 from __future__ import annotations
 
 import numpy as np
 
-from .common import KM, MPM, element_ids, gauss
+from .common import KM, MPM, element_ids, gauss, load_grid, local_positions
 
 
 def Factory(settings, model):
@@ -28,12 +29,14 @@ class SetMaterialPointStateProcess(KM.Process):
         super().__init__()
         settings.ValidateAndAssignDefaults(KM.Parameters("""{
             "model_part_name": "MPM_Material",
+            "deck_folder": ".",
             "state_file": "state/points.npy",
             "tolerance": 1e-5
         }"""))
         self.model = model
         self.model_part_name = settings["model_part_name"].GetString()
         self.state_file = settings["state_file"].GetString()
+        self.deck = settings["deck_folder"].GetString()
         self.tolerance = settings["tolerance"].GetDouble()
 
     def ExecuteBeforeSolutionLoop(self):
@@ -48,16 +51,16 @@ class SetMaterialPointStateProcess(KM.Process):
         ids = element_ids(mp)
         if n and not np.array_equal(ids, ids[0] + np.arange(n)):
             raise RuntimeError("dampm: material point ids are not consecutive; cannot map them to the state rows")
+        pos = local_positions(state, load_grid(self.deck))
         coord = gauss(mp, MPM.MP_COORD).reshape(n, 3)
-        dev = np.abs(coord - state["position_local"]).max() if n else 0.0
+        dev = np.abs(coord - pos).max() if n else 0.0
         if dev > self.tolerance:
-            k = int(np.argmax(np.abs(coord - state["position_local"]).max(axis=1)))
+            k = int(np.argmax(np.abs(coord - pos).max(axis=1)))
             raise RuntimeError(f"dampm: material point {k} was generated at {coord[k].tolist()} but the deck has "
-                               f"{state['position_local'][k].tolist()} (deviation {dev:.3g} m): the body elements "
+                               f"{pos[k].tolist()} (deviation {dev:.3g} m): the body elements "
                                f"and the state rows are not in the same order")
         pi = mp.ProcessInfo
         vel = state["velocity"]
-        pos = state["position_local"]
         mass = state["mass"]
         vol = state["volume"]
         for k, e in enumerate(mp.Elements):
