@@ -88,9 +88,9 @@ def worker_deck(n: int, folder: Path) -> dict:
     parts, terrain, wall = case(n)
     write_h5(folder / "points.h5", parts, attrs={"crs": terrain.crs})
     tim = {}
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     man = write_deck(folder / "points.h5", terrain, wall, folder / "deck", options(), timings=tim)
-    wall_s = time.perf_counter() - t0
+    wall_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
     sizes = {f: (folder / "deck" / f).stat().st_size for f in ("body.mdpa", "grid.mdpa", "state/points.npy")}
     shm = Path("/dev/shm")
     wall_shm = None
@@ -100,19 +100,20 @@ def worker_deck(n: int, folder: Path) -> dict:
         write_deck(folder / "points.h5", terrain, wall, target, options())
         wall_shm = time.perf_counter() - t1
         shutil.rmtree(target, ignore_errors=True)
-    return {"n": man["totals"]["count"], "seconds": wall_s, "seconds_shm": wall_shm, "stages": tim, "bytes": sizes,
+    return {"n": man["totals"]["count"], "seconds": wall_s, "cpu_seconds": cpu_s, "seconds_shm": wall_shm,
+            "stages": tim, "bytes": sizes, "load_average": os.getloadavg()[0],
             "grid_cells": man["grid"]["elements"], "maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
-def run_driver(deck: Path, env) -> float | None:
-    """Run the driver on a deck (no summaries needed); seconds per step of the loop."""
+def run_driver(deck: Path, env):
+    """Run the driver on a deck (no summaries needed); (wall, CPU) seconds per step of the loop."""
     from dampm_kratos.kratos.runner import _loop_cost
     log = deck / "run" / "kratos.log"
     (deck / "run").mkdir(exist_ok=True)
     with open(log, "wb") as fh:
         subprocess.run([sys.executable, "-m", "dampm_kratos.kratos.driver", str(deck)], stdout=fh,
                        stderr=subprocess.STDOUT, cwd=deck, env=env, check=True)
-    return _loop_cost(log)
+    return _loop_cost(log), _loop_cost(log, 5)
 
 
 def kratos_case(n: int, steps: int, folder: Path, cpu) -> dict:
@@ -130,18 +131,19 @@ def kratos_case(n: int, steps: int, folder: Path, cpu) -> dict:
     t0 = time.perf_counter()
     s = run_deck(deck, threads=1, plot=False)
     wall_with = time.perf_counter() - t0
-    with_ours = s["seconds_per_step"]
+    with_ours, with_ours_cpu = s["seconds_per_step"], s["cpu_seconds_per_step"]
     pp["processes"]["list_other_processes"] = pp["processes"]["list_other_processes"][:1]
     (deck / "ProjectParameters.json").write_text(json.dumps(pp, indent=2))
     env = dict(os.environ, **ENV1)
     env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    alone = run_driver(deck, env)
+    alone, alone_cpu = run_driver(deck, env)
     npts = man["totals"]["count"]
     return {"n": npts, "grid_cells": man["grid"]["elements"], "steps": s["steps"], "time_step": dt,
             "seconds_per_step": with_ours, "seconds_per_step_kratos_only": alone,
-            "per_1000_points": with_ours / npts * 1000, "per_1000_points_kratos_only": alone / npts * 1000,
-            "us_per_point_kratos_only": alone / npts * 1e6, "run_wall_s": wall_with,
-            "points_lost": s["points_lost"]}
+            "cpu_seconds_per_step": with_ours_cpu, "cpu_seconds_per_step_kratos_only": alone_cpu,
+            "per_1000_points": with_ours_cpu / npts * 1000, "per_1000_points_kratos_only": alone_cpu / npts * 1000,
+            "us_per_point_kratos_only": alone_cpu / npts * 1e6, "run_wall_s": wall_with,
+            "load_average": os.getloadavg()[0], "points_lost": s["points_lost"]}
 
 
 # --- driver ----------------------------------------------------------------------------------------
@@ -190,30 +192,37 @@ def markdown(res: dict, command: str) -> str:
              f"(MPMApplication {m['kratos'].get('KratosMPMApplication')})",
              f"- date: {m['date']}", f"- reproduce: `{command}`", "",
              "### Writing a deck (`write_deck`, from the points' HDF5 file to a disk folder)", "",
-             "| N points | grid cells | read | grid + barrier | materials | body.mdpa | grid.mdpa | state | barrier files | manifest | **total, disk** (median; all reps) | total, /dev/shm | body.mdpa MB | peak RSS MB |",
-             "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "| N points | grid cells | read | grid + barrier | materials | body.mdpa | grid.mdpa | state | barrier files | manifest | **wall, disk** (median; all reps) | CPU time (median) | wall, /dev/shm | body.mdpa MB | peak RSS MB |",
+             "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in res["decks"]:
         st = r["stages"]
         lines.append(f"| {r['n']:,} | {r['grid_cells']:,} | " + " | ".join(
             f"{st.get(k, 0):.3f}" for k in ("read", "grid_and_barrier", "materials", "body_mdpa", "grid_mdpa", "state",
                                             "barrier_files", "manifest"))
             + f" | **{r['seconds']:.2f} s** ({', '.join(f'{v:.2f}' for v in r['all_seconds'])}) | "
-              f"{_s(r.get('seconds_shm_median'))} | {r['bytes']['body.mdpa'] / 1e6:.0f} | {r['maxrss_mb']:.0f} |")
+              f"{_s(r.get('cpu_seconds_median'))} | {_s(r.get('seconds_shm_median'))} | "
+              f"{r['bytes']['body.mdpa'] / 1e6:.0f} | {r['maxrss_mb']:.0f} |")
     big = [r for r in res["decks"] if r["n"] >= TARGET["n"]]
     if big:
         r = big[0]
         ok = "meets" if r["seconds"] <= TARGET["seconds"] else "misses"
-        lines += ["", f"A deck of {r['n']:,} points takes {r['seconds']:.2f} s (median), which {ok} the "
-                      f"{TARGET['seconds']:.0f} s target (to /dev/shm: {_s(r.get('seconds_shm_median'))}); stages in seconds of the "
+        okc = "meets" if r["cpu_seconds_median"] <= TARGET["seconds"] else "misses"
+        lines += ["", f"A deck of {r['n']:,} points takes {r['seconds']:.2f} s of wall time (median; best "
+                      f"{r['best_seconds']:.2f} s), which {ok} the {TARGET['seconds']:.0f} s target, and "
+                      f"{r['cpu_seconds_median']:.2f} s of CPU time, which {okc} it. The VM's two CPUs were shared "
+                      f"with other jobs (load average {r.get('load_average', float('nan')):.1f} during the median run), "
+                      "so the wall times include waiting for the CPU and the disk. "
+                      f"To /dev/shm: {_s(r.get('seconds_shm_median'))}. Stages in seconds of wall time of the "
                       "median run (a warm-up deck loaded imports and the numba cache first). Writing 400 MB to the disk "
                       "folder is subject to the page cache's write-back throttling, hence the spread."]
     lines += ["", "### KRATOS explicit steps (one thread)", "",
-              "| N points | grid cells | steps | s / step (with our processes) | s / step (KRATOS alone) | s / step / 1000 points (with) | s / step / 1000 points (alone) | µs / point / step (alone) |",
-              "|---:|---:|---:|---:|---:|---:|---:|---:|"]
+              "| N points | grid cells | steps | CPU s / step (with our processes) | CPU s / step (KRATOS alone) | CPU s / step / 1000 points (with) | CPU s / step / 1000 points (alone) | µs / point / step (alone) | wall s / step (with; alone) |",
+              "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in res["runs"]:
-        lines.append(f"| {r['n']:,} | {r['grid_cells']:,} | {r['steps']} | {r['seconds_per_step']:.4f} | "
-                     f"{r['seconds_per_step_kratos_only']:.4f} | {r['per_1000_points']:.4f} | "
-                     f"{r['per_1000_points_kratos_only']:.4f} | {r['us_per_point_kratos_only']:.1f} |")
+        lines.append(f"| {r['n']:,} | {r['grid_cells']:,} | {r['steps']} | {r['cpu_seconds_per_step']:.4f} | "
+                     f"{r['cpu_seconds_per_step_kratos_only']:.4f} | {r['per_1000_points']:.4f} | "
+                     f"{r['per_1000_points_kratos_only']:.4f} | {r['us_per_point_kratos_only']:.1f} | "
+                     f"{r['seconds_per_step']:.4f}; {r['seconds_per_step_kratos_only']:.4f} |")
     lines += ["", "The grid grows with the block here (margins and run-up height are fixed multiples of the cell), "
                   "so the per-point figure includes the grid's share (the notes measured about 5 µs per grid cell and "
                   "step: the point search is rebuilt over the whole grid every step). 'With our processes' adds the "
@@ -258,7 +267,9 @@ def main(argv=None):
         secs = [r["seconds"] for r in reps]
         med = sorted(reps, key=lambda r: r["seconds"])[len(reps) // 2]
         shm = [r["seconds_shm"] for r in reps if r.get("seconds_shm") is not None]
-        med = dict(med, all_seconds=secs, seconds=statistics.median(secs),
+        cpu = [r["cpu_seconds"] for r in reps]
+        med = dict(med, all_seconds=secs, seconds=statistics.median(secs), best_seconds=min(secs),
+                   cpu_seconds_median=statistics.median(cpu), all_cpu_seconds=cpu,
                    seconds_shm_median=statistics.median(shm) if shm else None)
         res["decks"].append(med)
         print(f"deck N={med['n']:,}: {med['seconds']:.2f} s (reps {', '.join(f'{s:.2f}' for s in secs)})", flush=True)
@@ -266,9 +277,9 @@ def main(argv=None):
     for n in (RUN_NS_QUICK if a.quick else RUN_NS):
         r = spawn(["--worker-run", str(n), "--steps", str(a.steps), "--disk", str(a.disk)], a.cpu)
         res["runs"].append(r)
-        print(f"KRATOS N={r['n']:,}: {r['seconds_per_step']:.4f} s/step with our processes, "
-              f"{r['seconds_per_step_kratos_only']:.4f} s/step alone ({r['us_per_point_kratos_only']:.1f} µs/point)",
-              flush=True)
+        print(f"KRATOS N={r['n']:,}: CPU {r['cpu_seconds_per_step']:.4f} s/step with our processes, "
+              f"{r['cpu_seconds_per_step_kratos_only']:.4f} s/step alone ({r['us_per_point_kratos_only']:.1f} µs/point); "
+              f"wall {r['seconds_per_step']:.4f} / {r['seconds_per_step_kratos_only']:.4f}", flush=True)
     res["elapsed_s"] = time.perf_counter() - t0
     RESULTS.mkdir(parents=True, exist_ok=True)
     name = "kratos_quick" if a.quick else "kratos"

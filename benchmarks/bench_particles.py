@@ -241,6 +241,7 @@ def touch_probe(config: str, settle: float, reps: int = 3) -> dict:
     for _ in range(reps):
         if regime == "vm_cold":
             time.sleep(settle)
+        wait_idle(patience=60.0)
         env = {**os.environ, **SINGLE_THREAD_ENV, **VARIANTS[variant]}
         out = subprocess.run([sys.executable, "-c", _PROBE, regime], env=env, capture_output=True, text=True,
                              check=True)
@@ -250,6 +251,30 @@ def touch_probe(config: str, settle: float, reps: int = 3) -> dict:
     return {"bytes": 256_000_000, "first_touch_s": first, "second_pass_s": second,
             "first_touch_GBps_median": 0.256 / statistics.median(first),
             "second_pass_GBps_median": 0.256 / statistics.median(second)}
+
+
+def _cpu_busy(interval: float = 0.5) -> float:
+    """Busy fraction of all CPUs over ``interval`` seconds (from /proc/stat)."""
+    def snap():
+        with open("/proc/stat") as fh:
+            v = [int(x) for x in fh.readline().split()[1:]]
+        idle = v[3] + v[4]
+        return sum(v), idle
+    t0, i0 = snap()
+    time.sleep(interval)
+    t1, i1 = snap()
+    return 1.0 - (i1 - i0) / max(t1 - t0, 1)
+
+
+def wait_idle(threshold: float = 0.2, patience: float = 300.0) -> float:
+    """Wait until the machine is idle (busy < ``threshold`` twice in a row); returns the seconds waited."""
+    t0 = time.perf_counter()
+    quiet = 0
+    while time.perf_counter() - t0 < patience:
+        quiet = quiet + 1 if _cpu_busy() < threshold else 0
+        if quiet >= 2:
+            break
+    return time.perf_counter() - t0
 
 
 def run_worker(n, config, args) -> dict:
@@ -266,7 +291,9 @@ def run_worker(n, config, args) -> dict:
         cmd += ["--prime"]
     else:
         time.sleep(args.settle)  # let the memory freed by the previous worker go back to the host
-    for attempt in range(1, 4):
+    waited = 0.0
+    for attempt in range(1, 7):
+        waited += wait_idle(patience=args.patience)
         load = os.getloadavg()[0]
         out = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=str(ROOT))
         if out.returncode != 0:
@@ -274,8 +301,9 @@ def run_worker(n, config, args) -> dict:
         res = json.loads(out.stdout.strip().splitlines()[-1])
         res["loadavg_1min_before"] = load  # > ~0.5 on an otherwise idle machine: something else was running
         res["attempt"] = attempt
+        res["waited_for_idle_s"] = waited
         # the generation is pure CPU work on one core: CPU time well below wall time means the core was
-        # shared with another process; run it again (at most twice)
+        # shared with another process; run it again (at most 5 times)
         if res["generate_wall"] < 0.02 or res["generate_cpu"] >= 0.9 * res["generate_wall"]:
             break
         print(f"  (N={n}: generation got {100 * res['generate_cpu'] / res['generate_wall']:.0f} % of the core, "
@@ -461,7 +489,12 @@ def markdown(result: dict, command: str) -> str:
         lines += ["First-touch probe, 256 MB `np.empty` + fill in a fresh process (median of 3): " + "; ".join(
             f"`{k}` {v['first_touch_GBps_median']:.2f} GB/s (second pass {v['second_pass_GBps_median']:.1f} GB/s)"
             for k, v in pr.items()) + ".", ""]
+    att = sum(r["attempts"] for b in cfgs.values() for r in b["summary"])
+    nrun = sum(result["reps"] for b in cfgs.values() for r in b["summary"])
     lines += ["Notes:", "",
+              "- this is a shared 2-vCPU VM: before each process the driver waits until the machine is idle "
+              "(< 20 % busy), and a run whose generation got < 90 % of a core is repeated; "
+              f"{att - nrun} of {nrun} runs were repeated for that reason.",
               "- *VM-cold*: the driver waits "
               f"{result['settle_s']:g} s before each process, so the guest's free memory has been reported back "
               "to the host (virtio-balloon free-page reporting, ≈ 2 s delay) and every first touch is a host "
@@ -515,6 +548,8 @@ def main(argv=None):
     ap.add_argument("--configs", default=",".join(CONFIGS),
                     help="comma-separated VARIANT/REGIME pairs (default: %(default)s)")
     ap.add_argument("--settle", type=float, default=6.0, help="seconds to wait before a VM-cold worker")
+    ap.add_argument("--patience", type=float, default=300.0,
+                    help="longest wait for an idle machine (other processes < 20 %% CPU) before each worker")
     ap.add_argument("--disk", type=Path, default=HERE / "out", help="disk folder for the HDF5 write")
     ap.add_argument("--shm", type=Path, default=Path("/dev/shm"), help="RAM folder for the HDF5 write")
     ap.add_argument("--cpu", type=int, default=None,

@@ -3,7 +3,7 @@
 ``python -m dampm_kratos.kratos.driver DECK [--end-time T]`` changes into the deck folder, reads
 ``ProjectParameters.json`` (``--end-time`` replaces ``problem_data.end_time``) and runs
 :class:`~KratosMultiphysics.MPMApplication.mpm_analysis.MpmAnalysis`. Instead of KRATOS's two lines per
-step it prints one ``dampm step <n> time <t> points <count> wall <s>`` line per step (flushed, so that the parent
+step it prints one ``dampm step <n> time <t> points <count> wall <s> cpu <s>`` line per step (flushed, so that the parent
 knows the step and time of a crash from the log), and ``dampm finished`` at the end. The parent
 (:mod:`.runner`) sends stdout and stderr to ``DECK/run/kratos.log``.
 """
@@ -39,9 +39,9 @@ def main(argv=None) -> int:
             mp = self._GetSolver().GetComputingModelPart()
             pi = mp.ProcessInfo
             print(f"dampm step {pi[KM.STEP]} time {pi[KM.TIME]:.9g} points {mp.NumberOfElements()} "
-                  f"wall {time.perf_counter() - t0:.6f}", flush=True)
+                  f"wall {time.perf_counter() - t0:.6f} cpu {time.process_time() - c0:.6f}", flush=True)
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         Analysis(KM.Model(), params).Run()
     except Exception:  # a Python-level failure: the traceback goes to the log, the exit code says failed

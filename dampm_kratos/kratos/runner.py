@@ -22,7 +22,7 @@ import numpy as np
 
 from ..errors import DampmError, InputError
 
-STEP_LINE = re.compile(rb"dampm step (\d+) time (\S+) points (\d+)(?: wall (\S+))?")
+STEP_LINE = re.compile(rb"dampm step (\d+) time (\S+) points (\d+)(?: wall (\S+))?(?: cpu (\S+))?")
 
 
 class KratosRunError(DampmError):
@@ -67,8 +67,9 @@ def _last_step(path: Path):
     return int(m.group(1)), float(m.group(2)), int(m.group(3))
 
 
-def _loop_cost(path: Path):
-    """Wall seconds per step of the time loop, from the first and the last step lines (no start-up)."""
+def _loop_cost(path: Path, group: int = 4):
+    """Seconds per step of the time loop (group 4: wall, 5: CPU), from the first and the last step
+    lines (no start-up)."""
     try:
         with open(path, "rb") as fh:
             head = fh.read(1 << 18)
@@ -78,10 +79,10 @@ def _loop_cost(path: Path):
     last = None
     for last in STEP_LINE.finditer(_tail(path)):
         pass
-    if not first or not last or first.group(4) is None or last.group(4) is None:
+    if not first or not last or first.group(group) is None or last.group(group) is None:
         return None
     n = int(last.group(1)) - int(first.group(1))
-    return (float(last.group(4)) - float(first.group(4))) / n if n > 0 else None
+    return (float(last.group(group)) - float(first.group(group))) / n if n > 0 else None
 
 
 def _describe_rc(rc: int) -> str:
@@ -220,6 +221,7 @@ def summarize_run(deck: Path, man: dict, t_end: float, wall: float, threads: int
         "force_smoothing_samples": frc.get("smoothing_samples"),
         "wall_time": wall, "threads": threads,
         "seconds_per_step": _loop_cost(run / "kratos.log"),
+        "cpu_seconds_per_step": _loop_cost(run / "kratos.log", 5),
         "files": {"log": str(run / "kratos.log"), "force_csv": str(run / "force.csv"), "points_series": pts["series"],
                   "start_state": str(run / "start_state.npy")},
         "force": frc, "points": {k: pts[k] for k in ("lost_ids", "crossing_ids", "check_every", "max_speed_sampled", "outputs")},

@@ -99,7 +99,7 @@ class PointOutputProcess(KM.Process):
                 self.lost.append((int(r), float(time), self._where(x)))
         pos = gauss(self.mp, MPM.MP_COORD).reshape(-1, 3)
         if step % self.check_every == 0 and self.solid.any():
-            ok, el, _, _, _ = self.grid.locate(pos)
+            ok, el = self.grid.cell_index(pos)
             inside = ok & self.solid[np.maximum(el, 0)]
             if inside.any():
                 self.crossed[rows[inside]] = True
@@ -162,7 +162,7 @@ class PointOutputProcess(KM.Process):
         if not self.series or self.series[-1][1] != f"points_{pi[KM.STEP]:07d}.vtu":
             self._output(pi[KM.TIME], pi[KM.STEP], rows, pos)
         mass = gauss(self.mp, MPM.MP_MASS).reshape(-1)
-        ok, _, _, _, _ = self.grid.locate(pos)
+        ok, _ = self.grid.cell_index(pos)
         # points outside the grid now are deleted at the next step's search: count them as lost
         pending = [(int(r), float(pi[KM.TIME]), self._where(x)) for r, x in zip(rows[~ok], pos[~ok])]
         lost = self.lost + pending
