@@ -288,8 +288,10 @@ def markdown(res) -> str:
          f"10⁷ 3D points from 10⁵ columns (h ≈ 10.05 m, r = {SPACING_Z} m, M_p = 100 per column; "
          "paper placement, w = 0, uniform profile), read → convert → HDF5, as `dampm convert` runs it "
          "(`run_convert`). Fresh process per run after an untimed warm-up (numba cache, HDF5); "
-         f"`NUMBA_NUM_THREADS=1`, one pinned CPU per rank; medians of {res['reps']} runs. Times in seconds; "
-         "*total* is barrier to barrier (all ranks done, file renamed into place).", "",
+         f"`NUMBA_NUM_THREADS=1`, one pinned CPU per rank; medians of {res['reps']} runs, the configurations "
+         "taking turns in each round. Times in seconds; *total* is barrier to barrier (all ranks done, file "
+         "renamed into place); *CPU s* is the time the ranks were on a CPU (user + system): well below "
+         "ranks × total means something else was running.", "",
          f"- machine: {m['cpu_model']}, {m['logical_cpus']} logical CPUs, {(m['mem_total_bytes'] or 0) / 2**30:.0f} GiB, "
          f"KVM guest: {m['hypervisor']}; Linux {m['kernel']}; Python {m['python']}, numpy {m['numpy']}, "
          f"numba {m['numba']}, h5py {m['h5py']} (HDF5 {m['hdf5']})",
@@ -299,14 +301,16 @@ def markdown(res) -> str:
          f"peak RSS per rank stays at {min(s['peak_rss'] for s in res['configs'].values()) / 1e6:.0f}–"
          f"{max(s['peak_rss'] for s in res['configs'].values()) / 1e6:.0f} MB (interpreter and libraries included; "
          f"the primed runs' RSS includes their priming buffer)", ""]
-    L.append("| ranks | destination | memory | read | convert | checks | write | **total** | min–max total | ns / point | CPU s (all ranks) | speed-up vs 1 rank | load avg before |")
-    L.append("|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    L.append("| ranks | destination | memory | read | convert | checks | write | **total** | min–max total | ns / point | CPU s (all ranks) | speed-up (medians) | speed-up (best runs) | max load avg before |")
+    L.append("|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for key, s in res["configs"].items():
         ranks, dest, regime = key.split("/")
         sp = res["speedup"].get(f"{dest}/{regime}") if ranks != "1" else None
+        spb = res["speedup_best"].get(f"{dest}/{regime}") if ranks != "1" else None
         L.append(f"| {ranks} | {dest} | {regime} | {fmt(s['read'])} | {fmt(s['convert'])} | {fmt(s['checks'])} | "
                  f"{fmt(s['write'])} | **{fmt(s['total'])}** | {fmt(s['min_total'])}–{fmt(s['max_total'])} | "
                  f"{s['ns_per_point']:.0f} | {s['cpu_s']:.3f} | {'' if sp is None else f'{sp:.2f}'} | "
+                 f"{'' if spb is None else f'{spb:.2f}'} | "
                  f"{s['max_loadavg_before']:.2f} |")
     L.append("")
     one = {k: v for k, v in res["configs"].items() if k.startswith("1/")}
@@ -383,28 +387,31 @@ def main(argv=None):
     res = {"command": command, "machine": machine_info(), "block_points": BLOCK_POINTS, "reps": args.reps, "settle_s": args.settle,
            "target": TARGET, "spacing_z": SPACING_Z, "columns": N_COLUMNS, "configs": {}, "runs": {}}
     t_start = time.perf_counter()
-    for regime in [r.strip() for r in args.regimes.split(",") if r.strip()]:
-        for dest in [d.strip() for d in args.dests.split(",") if d.strip()]:
-            for ranks in [int(r) for r in args.ranks.split(",")]:
-                key = f"{ranks}/{dest}/{regime}"
-                runs = []
-                for rep in range(args.reps):
-                    r = run_worker(ranks, dest, regime, args, columns)
-                    runs.append(r)
-                    print(f"[{key}] rep {rep + 1}/{args.reps}: {r['points']:,} points: read {r['read']:.3f}, "
-                          f"convert {r['convert']:.3f}, checks {r['checks']:.3f}, write {r['write']:.3f} -> total "
-                          f"{r['total']:.3f} s (load {r['loadavg_1min_before']:.2f})", flush=True)
-                res["runs"][key] = runs
-                res["configs"][key] = summarise(runs)
-                res["file_bytes"] = runs[0]["file_bytes"]
+    keys = [f"{ranks}/{dest}/{regime}" for regime in [r.strip() for r in args.regimes.split(",") if r.strip()]
+            for dest in [d.strip() for d in args.dests.split(",") if d.strip()]
+            for ranks in [int(r) for r in args.ranks.split(",")]]
+    # repetitions outermost: every configuration runs once per round, so that other work on a shared
+    # machine falls on all of them alike rather than on whichever ran at the time
+    for rep in range(args.reps):
+        for key in keys:
+            ranks, dest, regime = key.split("/")
+            r = run_worker(int(ranks), dest, regime, args, columns)
+            res["runs"].setdefault(key, []).append(r)
+            res["file_bytes"] = r["file_bytes"]
+            print(f"[{key}] rep {rep + 1}/{args.reps}: {r['points']:,} points: read {r['read']:.3f}, "
+                  f"convert {r['convert']:.3f}, checks {r['checks']:.3f}, write {r['write']:.3f} -> total "
+                  f"{r['total']:.3f} s, CPU {r['cpu_s']:.3f} s (load {r['loadavg_1min_before']:.2f})", flush=True)
+    for key in keys:
+        res["configs"][key] = summarise(res["runs"][key])
     res["write_probe"] = {d: write_probe(args.shm if d == "shm" else args.disk)
                           for d in [d.strip() for d in args.dests.split(",") if d.strip()]}
-    res["speedup"], res["speedup_stages"] = {}, {}
+    res["speedup"], res["speedup_best"], res["speedup_stages"] = {}, {}, {}
     for key, s in res["configs"].items():
         ranks, dest, regime = key.split("/")
         one = res["configs"].get(f"1/{dest}/{regime}")
         if ranks != "1" and one:
             res["speedup"][f"{dest}/{regime}"] = one["total"] / s["total"]
+            res["speedup_best"][f"{dest}/{regime}"] = one["min_total"] / s["min_total"]
             res["speedup_stages"][f"{dest}/{regime}"] = {k: one[k] / s[k] for k in STAGES if s[k] > 0}
     hashes = {h for s in res["configs"].values() for h in s["hashes"]}
     res["identical"] = len(hashes) <= 1

@@ -2,6 +2,7 @@
 
 Outputs under the run folder ``DIR``::
 
+    DIR/terrain.tif              the terrain, when it was generated from an expression
     DIR/run.json                 summary: case hash, ranks, steps, end time, mass balance, wall time
     DIR/timeseries.csv           time, dt, step, mass, outflow, kinetic_energy, max_speed, centroid
     DIR/peak_thickness.tif       peak flow thickness [m] (vertical), DTM grid and CRS
@@ -127,6 +128,11 @@ class Run:
             self.say(f"start: {dec.size} rank(s), {len(parts)} particles, case hash {case.hash()}, "
                      f"dampm-kratos {__version__}")
         self.mass0 = dec.allreduce(float(parts["mass"].sum()), "sum")
+        if self.rank == 0 and terrain.path is None:
+            # a generated terrain is written beside the outputs, for GIS and for the later stages
+            # (dampm convert --dtm, dampm kratos-deck --dtm)
+            from ..io.terrain import write_geotiff
+            write_geotiff(self.out / "terrain.tif", terrain, terrain.z, description="terrain elevation [m]")
 
     def _setup_restart(self):
         case, dec = self.case, self.dec
