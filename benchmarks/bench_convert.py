@@ -284,6 +284,8 @@ def fmt(v):
 
 def markdown(res) -> str:
     m = res["machine"]
+    rss = [s["peak_rss"] for k, s in res["configs"].items() if not k.endswith("primed")] or \
+        [s["peak_rss"] for s in res["configs"].values()]
     L = [SECTION, "",
          f"10⁷ 3D points from 10⁵ columns (h ≈ 10.05 m, r = {SPACING_Z} m, M_p = 100 per column; "
          "paper placement, w = 0, uniform profile), read → convert → HDF5, as `dampm convert` runs it "
@@ -298,9 +300,8 @@ def markdown(res) -> str:
          f"- date: {m['date']}; reproduce: `{res['command']}`",
          f"- output: {res['file_bytes'] / 1e9:.2f} GB HDF5 (128 B/point; acceleration and material as fill values); "
          f"each rank converts and writes blocks of {res['block_points']:,} points through reused buffers, so the "
-         f"peak RSS per rank stays at {min(s['peak_rss'] for s in res['configs'].values()) / 1e6:.0f}–"
-         f"{max(s['peak_rss'] for s in res['configs'].values()) / 1e6:.0f} MB (interpreter and libraries included; "
-         f"the primed runs' RSS includes their priming buffer)", ""]
+         f"peak RSS per rank stays at {min(rss) / 1e6:.0f}–{max(rss) / 1e6:.0f} MB in the unprimed runs "
+         f"(interpreter and libraries included)", ""]
     L.append("| ranks | destination | memory | read | convert | checks | write | **total** | min–max total | ns / point | CPU s (all ranks) | speed-up (medians) | speed-up (best runs) | max load avg before |")
     L.append("|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for key, s in res["configs"].items():
@@ -366,6 +367,8 @@ def main(argv=None):
     ap.add_argument("--cpu", type=int, default=None, help="CPU of the one-rank worker (default: the last)")
     ap.add_argument("--no-hash", action="store_true", help="skip the dataset hash after each run")
     ap.add_argument("--no-write-results", action="store_true", help="print only; leave results/ and RESULTS.md")
+    ap.add_argument("--markdown-from", type=Path, metavar="JSON",
+                    help="only rewrite the RESULTS.md section from a saved results/convert.json")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--columns", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--dest-dir", type=Path, help=argparse.SUPPRESS)
@@ -373,6 +376,9 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if args.worker:
         worker(args)
+        return 0
+    if args.markdown_from:
+        update_results_md(HERE / "RESULTS.md", markdown(json.loads(args.markdown_from.read_text())))
         return 0
     for k, v in SINGLE_THREAD_ENV.items():
         os.environ.setdefault(k, v)

@@ -253,6 +253,7 @@ INFO_HELP = textwrap.dedent("""\
 
     examples:
       dampm info out/particles.h5
+      dampm info out/particles.h5 --json
       dampm info runs/alr --json
       dampm info runs/alr/checkpoints/ckpt_00001343.h5 --json | python -c "import json,sys; print(json.load(sys.stdin)['time'])"
     """)
