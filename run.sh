@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
-# The main job on the built-in default case: creates .venv from PyPI on first use, then runs
-#   dampm particles cases/alr_crop/case.toml
-# (particles on a terrain crop that ships with the repository; outputs in cases/alr_crop/out/).
-# Extra arguments go to dampm particles, e.g. ./run.sh --set particles.n=1000000
+# The main job on the built-in default case: creates .venv from PyPI on first use, then runs the whole
+# chain on cases/sliding_wall (generated terrain, nothing to download): depth-averaged runout ->
+# conversion of the columns before the wall to 3D points -> KRATOS MPM deck with the wall -> 3D impact
+# in KRATOS, impact-force plot and ParaView output, totals checked at every stage.
+# Outputs in cases/sliding_wall/out/. (The particles-only demo on real terrain: cases/alr_crop.)
 set -euo pipefail
 cd "$(dirname "$0")"
 ./scripts/bootstrap.sh
-.venv/bin/dampm particles cases/alr_crop/case.toml "$@"
-.venv/bin/dampm info cases/alr_crop/out/particles.h5
+exec cases/sliding_wall/run.sh "$@"
