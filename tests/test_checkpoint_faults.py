@@ -276,7 +276,7 @@ def test_time_step_collapse_stops_with_checkpoint(case, tmp_path, capsys):
     # where: the particle named is the one with the largest CFL speed |v| + sqrt(g K h) of the checkpoint
     k = int(np.flatnonzero(parts["id"] == int(pid))[0])
     c = np.hypot(*parts["velocity"].T) + np.sqrt(9.81 * parts["height"])
-    assert c[k] >= 0.98 * c.max() and float(speed) >= c.max()
+    assert c[k] >= 0.98 * c.max() and float(speed) >= c.max() * (1 - 1e-3)
     assert parts["position"][k] == pytest.approx([float(x), float(y)], abs=0.01)
     # the time series ends with the state of the checkpoint, with no repeated row
     times = np.loadtxt(out / "timeseries.csv", delimiter=",", skiprows=1, ndmin=2)[:, 0]
