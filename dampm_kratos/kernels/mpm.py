@@ -489,7 +489,7 @@ if numba is not None:
             uy = flip * (vel[p, 1] + dvy) + (1.0 - flip) * vpy
             X0 = gx0 - i0 * dx
             Y0 = gy0 - j0 * dy
-            gox, goy = _grad_bl(dzdx, dzdy, pos[p, 0], pos[p, 1], X0, Y0, dx, dy)
+            gox, goy = slx, sly   # with the linear basis the stencil value is the bilinear gradient
             pos[p, 0] += dt * (vpx - 0.5 * dvx)
             pos[p, 1] += dt * (vpy - 0.5 * dvy)
             # keep the surface-tangent speed across the change of slope (reprojection)
