@@ -193,7 +193,31 @@ def run_deck(deck, end_time: float | None = None, *, threads: int | None = None,
             summary["plot_error"] = str(exc)
     from ..io.atomic import write_text
     write_text(run / "summary.json", json.dumps(summary, indent=2) + "\n")
+    _check_health(summary, log)
     return summary
+
+
+#: a run that loses more than this fraction of its points inside the grid (not through its faces) diverged
+MAX_LOST_INSIDE = 0.5
+
+
+def _check_health(summary, log):
+    """A run in which KRATOS erased most points inside the grid, or whose force is not finite, failed."""
+    import math
+    n0 = summary.get("points_start") or 0
+    inside = (summary.get("lost_where") or {}).get("inside", 0)
+    problems = []
+    if n0 and inside > MAX_LOST_INSIDE * n0:
+        problems.append(f"{inside} of {n0} material points were erased inside the grid (KRATOS's point search "
+                        f"failed: the run diverged)")
+    pf, pm = summary.get("peak_force"), summary.get("peak_force_momentum")
+    if any(v is not None and not math.isfinite(v) for v in (pf, pm)):
+        problems.append("the impact force is not finite")
+    if problems:
+        raise KratosRunError("KRATOS ran to the end, but " + "; ".join(problems) + f". The summary is in "
+                             f"{log.parent / 'summary.json'}; see {log} (look for 'Search Element for Material "
+                             f"Point'). Try a finer grid (--cell), a smaller time step (--cfl) or "
+                             f"--vertical-velocity terrain in dampm convert")
 
 
 def summarize_run(deck: Path, man: dict, t_end: float, wall: float, threads: int) -> dict:
