@@ -28,6 +28,8 @@ from ..particles.schema import COLUMNS
 
 #: smallest strip width in cells (halos reach only the next strip)
 MIN_STRIP = 2 * HALO + 1
+#: steps between recuts of the strips (particles that cross a bound migrate every step)
+REBALANCE_EVERY = 10
 #: columns kept away from the DTM edge so that every stencil lies on the grid [cells]
 EDGE = 1
 
@@ -115,6 +117,7 @@ class Solver:
         self.dt = 0.0
         self.box = None
         self._stats = None
+        self._bounds_step = None
         # gravity-wave speed sqrt(K g h): the CFL condition uses the largest earth-pressure coefficient
         self._g_wave = physics.g * max(1.0, physics.k_earth, physics.k_pass)
         if initial_stress:
@@ -174,13 +177,19 @@ class Solver:
         return max(j0, 0), min(j1, t.ny), max(i0, 0), min(i1, t.nx)
 
     def rebalance(self, act):
-        """Strip bounds from the global histogram of particle cells along the longer axis; migrate."""
+        """Strip bounds along the longer axis from the global histogram of particle cells; migrate.
+
+        The strips are recut every ``REBALANCE_EVERY`` steps (or sooner when the active box squeezes a
+        strip below ``MIN_STRIP`` cells); in between only the outer bounds follow the active box, and the
+        particles that crossed a bound migrate.
+        """
         dec = self.dec
         j0, j1, i0, i1 = act
         if dec.size == 1:
             dec.set_bounds(0, np.array([i0, i1]))
             return
-        axis = 0 if (i1 - i0) >= (j1 - j0) else 1
+        due = self._bounds_step is None or self.step_count - self._bounds_step >= REBALANCE_EVERY
+        axis = (0 if (i1 - i0) >= (j1 - j0) else 1) if due else dec.axis
         lo, hi = (i0, i1) if axis == 0 else (j0, j1)
         n_ax = self.terrain.nx if axis == 0 else self.terrain.ny
         need = dec.size * MIN_STRIP
@@ -190,12 +199,21 @@ class Solver:
                                   f"(each strip needs {MIN_STRIP} nodes)")
             hi = min(n_ax, lo + need)
             lo = hi - need
-        cj, ci = self._cells(self.p["position"])
-        c = ci if axis == 0 else cj
-        hist = np.bincount(np.clip(c - lo, 0, hi - lo - 1), minlength=hi - lo).astype(np.int64)
-        hist = dec.allreduce(hist, "sum")
-        bounds = strip_bounds(hist, lo, hi, dec.size, MIN_STRIP)
-        dec.set_bounds(axis, bounds)
+        t = self.terrain
+        pos = self.p["position"]
+        c = (np.floor((pos[:, 0] - t.x0) / t.dx) if axis == 0 else np.floor((pos[:, 1] - t.y0) / t.dy)).astype(np.int64)
+        if not due:
+            b = dec.bounds.copy()
+            b[0], b[-1] = lo, hi
+            if np.all(np.diff(b) >= MIN_STRIP):
+                dec.set_bounds(axis, b)
+            else:
+                due = True
+        if due:
+            hist = np.bincount(np.clip(c - lo, 0, hi - lo - 1), minlength=hi - lo).astype(np.int64)
+            hist = dec.allreduce(hist, "sum")
+            dec.set_bounds(axis, strip_bounds(hist, lo, hi, dec.size, MIN_STRIP))
+            self._bounds_step = self.step_count
         arrays = {k: a for k, a in self.p.items()}
         moved = dec.migrate(arrays, c)
         if moved is not arrays:

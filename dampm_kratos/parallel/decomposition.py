@@ -236,23 +236,32 @@ class MPIDecomposition(Decomposition):
                 a[self._slices(box, hi, hi + HALO)] = r
 
     def migrate(self, arrays, cell_index):
-        """Send each particle to the rank owning its cell; returns this rank's arrays (same keys)."""
+        """Send each particle to the rank owning its cell; returns this rank's arrays (same keys).
+
+        Only the particles that leave are packed and sent; when none leaves anywhere the arrays are
+        returned untouched (no copy).
+        """
         owner = self.owner_of(cell_index)
-        if self.size == 1:
-            return arrays
-        order = np.argsort(owner, kind="stable")
-        counts = np.bincount(owner, minlength=self.size)
+        mine = owner == self.rank
+        n_out = int(len(owner) - np.count_nonzero(mine))
         # every rank takes part in the reduction (a short-circuit here would deadlock)
-        leaving = self.allreduce(int(len(owner) - counts[self.rank]), "sum")
-        if leaving == 0:
+        if self.allreduce(n_out, "sum") == 0:
             return arrays
-        splits = np.cumsum(counts)[:-1]
-        out = []
-        for k, a in arrays.items():
-            out.append((k, np.split(a[order], splits)))
-        send = [{k: parts[r] for k, parts in out} for r in range(self.size)]
+        send = [None] * self.size
+        if n_out:
+            out_idx = np.flatnonzero(~mine)
+            dest = owner[out_idx]
+            for r in np.unique(dest):
+                idx = out_idx[dest == r]
+                send[int(r)] = {k: a[idx] for k, a in arrays.items()}
         recv = self.comm.alltoall(send)
-        return {k: np.concatenate([d[k] for d in recv]) for k in arrays}
+        got = [d for d in recv if d is not None]
+        if not n_out and not got:
+            return arrays
+        kept = {k: (a[mine] if n_out else a) for k, a in arrays.items()}
+        if not got:
+            return kept
+        return {k: np.concatenate([kept[k]] + [d[k] for d in got]) for k in arrays}
 
 
 def make_decomposition(use_mpi: bool | None = None) -> Decomposition:
