@@ -68,11 +68,15 @@ def render() -> str:
              "Sections: `[terrain]`, `[release]`, `[particles]` (required), `[check]`, `[output]` (optional).\n"]
     for name, cls in cases.ParticlesCase.SECTIONS.items():
         parts.append(section_table(name, cls))
-    extra = getattr(cases, "EXTRA_CASES", {})
-    for title, (case_cls, names) in extra.items():
-        parts.append(f"## {title}\n")
-        for name in names:
-            parts.append(section_table(name, case_cls.SECTIONS[name]))
+    from . import run
+    parts.append("## Run case (`dampm run`)\n")
+    parts.append("A run case holds the sections of a particles case (`[release]` and `[particles]` may be left out "
+                 "when `solver.start` names a particle file) plus these; `[time]` is required. A rheology "
+                 "preset from `solvers/` can be named with `rheology.preset`; keys in the case override it. "
+                 "On restart only `time.end`, the stopping keys and the output/checkpoint keys may change "
+                 "(else `--force`).\n")
+    for name, cls in run.RUN_ONLY.items():
+        parts.append(section_table(name, cls))
     units = ["## Units accepted", "", "| dimension | SI unit | accepted |", "|---|---|---|"]
     for dim, table in UNITS.items():
         units.append(f"| {dim} | {SI_UNIT.get(dim, '')} | {', '.join(sorted(table))} |")
