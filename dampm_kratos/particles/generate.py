@@ -27,8 +27,9 @@ from . import sampling as smp
 #: a lattice whose count is off the requested n by more than this fraction is re-spaced once
 COUNT_TOLERANCE = 0.002
 
-#: peak memory of generation relative to the output arrays (measured by the benchmark)
-PEAK_FACTOR = 3.0
+#: peak memory of generation relative to the output arrays: the benchmark measures 1.07; the margin
+#: covers the sampler's temporaries (lattice masks, cut cells) and the writers
+PEAK_FACTOR = 2.0
 
 
 def available_memory() -> int:
@@ -163,13 +164,15 @@ def generate_columns(terrain, zone, ps, check=None, *, progress=None):
               "id": np.empty(n, dtype=np.int64), "material": np.empty(n, dtype=np.int32)}
     column_state(height, area, ps.density, ps.earth_pressure, GRAVITY, arrays["mass"], arrays["volume"],
                  arrays["stress"], arrays["id"], 0, arrays["material"], ps.material_id)
-    vel = np.empty((n, 2))
+    # a zero velocity stays as untouched zero pages (calloc): no first-touch cost, and the writer stores
+    # it as an HDF5 fill value
+    vel = np.zeros((n, 2)) if ps.velocity_field is None and not any(ps.velocity) else np.empty((n, 2))
     if ps.velocity_field is not None:
         from ..expr import Expression
         for k, src in enumerate(ps.velocity_field):
             e = Expression(src, ("x", "y"), key=f"particles.velocity_field[{k}]")
             vel[:, k] = e(x=pos[:, 0], y=pos[:, 1])
-    else:
+    elif any(ps.velocity):
         vel[:, 0] = ps.velocity[0]
         vel[:, 1] = ps.velocity[1]
     arrays["velocity"] = vel
