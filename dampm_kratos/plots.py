@@ -70,7 +70,7 @@ def particles_figure(path, terrain, parts, polygon=None, *, title="", margin=0.1
     fx0, fy0, fx1, fy1 = terrain.footprint
     ext = (max(fx0, bx0 - margin * w), max(fy0, by0 - margin * w), min(fx1, bx1 + margin * w), min(fy1, by1 + margin * w))
     fig, ax = _figure(terrain, (title + "\n" if title else "") + note, ext)
-    size = max(0.05, min(4.0, 2e4 / max(len(idx), 1)))
+    size = max(0.05, min(16.0, 1.5e5 / max(len(idx), 1)))   # points 2 in area at 10^4, fine dust at 10^6
     sc = ax.scatter(pos[idx, 0], pos[idx, 1], c=h[idx], s=size, cmap="viridis", linewidths=0, rasterized=True)
     if polygon is not None:
         plot_boundary(ax, polygon)
