@@ -5,6 +5,7 @@ No numerics here.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import textwrap
@@ -111,29 +112,43 @@ def cmd_particles(a) -> int:
     return 0
 
 
-def cmd_run(a) -> int:
-    from .config.run import RunCase
-    from .dampm.run import Run
+def _parallel_job(quiet: bool, *, rank0_only: bool = False):
+    """The decomposition of this job, its log tag (with the rank under MPI) and a progress printer."""
     from .parallel.decomposition import make_decomposition
     dec = make_decomposition()
     tag = f"[dampm r{dec.rank}/{dec.size}]" if dec.size > 1 else "[dampm]"
-    say = (lambda m: None) if a.quiet else (lambda m: print(f"{tag} {m}", file=sys.stderr, flush=True))
+    silent = quiet or (rank0_only and dec.rank != 0)
+    say = (lambda m: None) if silent else (lambda m: print(f"{tag} {m}", file=sys.stderr, flush=True))
+    return dec, tag, say
+
+
+@contextlib.contextmanager
+def _abort_together(dec, tag):
+    """Under MPI, one failing rank aborts the whole job with its message instead of hanging the others,
+    with the exit codes of a one-rank run (:func:`main`): 3 failed check, 2 bad input or a run that
+    cannot go on, 1 an internal error."""
+    try:
+        yield
+    except Exception as exc:
+        if dec.size > 1:
+            kind = "error" if isinstance(exc, DampmError) else f"internal error ({type(exc).__name__})"
+            print(f"{tag} {kind}: {exc}", file=sys.stderr, flush=True)
+            dec.abort(EXIT_CHECK if isinstance(exc, ConservationError) else
+                      EXIT_INPUT if isinstance(exc, DampmError) else 1)
+        raise
+
+
+def cmd_run(a) -> int:
+    from .config.run import RunCase
+    from .dampm.run import Run
+    dec, tag, say = _parallel_job(a.quiet)
     overrides = list(a.set or [])
     if a.n is not None:
         overrides.append(f"particles.n={a.n}")
     case = RunCase.load(a.case, overrides)
     out = Path(a.out) if a.out else (case.outputs.dir or (Path(a.case).resolve().parent / "out"))
-    try:
+    with _abort_together(dec, tag):
         summary = Run(case, out, restart=a.restart, force=a.force, progress=say, decomposition=dec).run()
-    except Exception as exc:
-        if dec.size > 1:
-            # one failing rank aborts the whole job with its message instead of hanging the others
-            kind = "error" if isinstance(exc, DampmError) else f"internal error ({type(exc).__name__})"
-            print(f"{tag} {kind}: {exc}", file=sys.stderr, flush=True)
-            # the exit codes of a one-rank run (main): 3 failed check, 2 bad input or a run that cannot go on
-            dec.abort(EXIT_CHECK if isinstance(exc, ConservationError) else
-                      EXIT_INPUT if isinstance(exc, DampmError) else 1)
-        raise
     if a.json and summary is not None:
         print(json.dumps(summary, default=str))
     return 0
@@ -142,10 +157,7 @@ def cmd_run(a) -> int:
 def cmd_convert(a) -> int:
     from .convert.columns_to_points import ConvertOptions
     from .convert.pipeline import run_convert
-    from .parallel.decomposition import make_decomposition
-    dec = make_decomposition()
-    tag = f"[dampm r{dec.rank}/{dec.size}]" if dec.size > 1 else "[dampm]"
-    say = (lambda m: None) if (a.quiet or dec.rank) else (lambda m: print(f"{tag} {m}", file=sys.stderr, flush=True))
+    dec, tag, say = _parallel_job(a.quiet, rank0_only=True)
     region = None
     if a.region:
         try:
@@ -155,14 +167,9 @@ def cmd_convert(a) -> int:
     opts = ConvertOptions(a.spacing_z, placement=a.placement, vertical_velocity=a.vertical_velocity,
                           profile=a.profile, k0=a.k0)
     formats = [f.strip() for f in (a.format or "h5").split(",")]
-    try:
+    with _abort_together(dec, tag):
         rep = run_convert(a.input, a.output, opts, region=region, drop_nonfinite=a.drop_nonfinite, dtm=a.dtm,
                           formats=formats, dec=dec, progress=say)
-    except Exception as exc:
-        if dec.size > 1:
-            print(f"{tag} error: {exc}", file=sys.stderr, flush=True)
-            dec.abort(EXIT_INPUT if isinstance(exc, InputError) else 1)
-        raise
     if a.json and dec.rank == 0:
         print(json.dumps(rep, default=str))
     return 0

@@ -10,7 +10,7 @@ import dataclasses
 from pathlib import Path
 
 from ..errors import InputError
-from .schema import Section, apply_overrides, config_hash, key, read_toml
+from .schema import Section, case_prologue, config_hash, key, read_toml
 
 SAMPLINGS = ("lattice", "jitter", "halton", "sobol", "gradient")
 
@@ -144,13 +144,7 @@ class ParticlesCase:
 
     @classmethod
     def from_dict(cls, data: dict, *, file=None, base=None, overrides=()):
-        data = apply_overrides(dict(data), overrides)
-        allowed = set(cls.SECTIONS) | set(getattr(cls, "EXTRA_SECTIONS", ()))
-        for name in data:
-            if name not in allowed:
-                from .schema import _suggest
-                raise InputError(f"unknown section [{name}]", file=file, field=name, fix=_suggest(name, sorted(allowed)))
-        base = Path(base) if base is not None else (Path(file).resolve().parent if file else Path.cwd())
+        data, base = case_prologue(data, cls.SECTIONS, file=file, base=base, overrides=overrides)
         sections = {}
         for name, sec in cls.SECTIONS.items():
             if name not in data and name not in cls.OPTIONAL:

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from ..errors import InputError
 from .cases import CheckSection, OutputSection, ParticlesCase, ParticlesSection, ReleaseSection, TerrainSection
-from .schema import Section, apply_overrides, config_hash, key, read_toml
+from .schema import Section, case_prologue, config_hash, key, read_toml
 
 RHEOLOGIES = ("frictionless", "coulomb", "voellmy", "bingham", "herschel_bulkley")
 PRESET_DIR = Path(__file__).resolve().parents[2] / "solvers"
@@ -103,13 +103,7 @@ class RunCase:
 
     @classmethod
     def from_dict(cls, data, *, file=None, base=None, overrides=()):
-        from .schema import _suggest
-        data = apply_overrides(dict(data), overrides)
-        for name in data:
-            if name not in cls.SECTIONS:
-                raise InputError(f"unknown section [{name}]", file=file, field=name,
-                                 fix=_suggest(name, sorted(cls.SECTIONS)))
-        base = Path(base) if base is not None else (Path(file).resolve().parent if file else Path.cwd())
+        data, base = case_prologue(data, cls.SECTIONS, file=file, base=base, overrides=overrides)
         rh = dict(data.get("rheology", {}))
         if rh.get("preset"):
             preset = PRESET_DIR / f"{rh['preset']}.toml"

@@ -203,6 +203,18 @@ def apply_overrides(data: dict, overrides) -> dict:
     return data
 
 
+def case_prologue(data: dict, sections, *, file=None, base=None, overrides=()):
+    """Shared start of loading a case: apply ``--set`` overrides, refuse unknown sections (naming the
+    closest one), and resolve the folder relative paths are taken from (the case file's, else ``base`` or
+    the working directory). Returns ``(data, base)``."""
+    data = apply_overrides(dict(data), overrides)
+    for name in data:
+        if name not in sections:
+            raise InputError(f"unknown section [{name}]", file=file, field=name, fix=_suggest(name, sorted(sections)))
+    base = Path(base) if base is not None else (Path(file).resolve().parent if file else Path.cwd())
+    return data, base
+
+
 def config_hash(resolved: dict) -> str:
     """SHA-256 of the canonical JSON of a resolved configuration (first 16 hex digits)."""
     text = json.dumps(resolved, sort_keys=True, separators=(",", ":"), default=str)
