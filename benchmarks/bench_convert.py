@@ -342,17 +342,8 @@ def markdown(res) -> str:
 
 
 def update_results_md(path: Path, section: str):
-    if path.exists():
-        text = path.read_text()
-        if SECTION in text:
-            start = text.index(SECTION)
-            nxt = text.find("\n## ", start + len(SECTION))
-            text = text[:start] + section.rstrip() + "\n" + (text[nxt:] if nxt >= 0 else "")
-        else:
-            text = text.rstrip() + "\n\n" + section
-    else:
-        text = "# Benchmark results\n\nMeasured figures of the benchmarks in this folder (see README.md).\n\n" + section
-    path.write_text(text.rstrip() + "\n")
+    from _common import update_results_md as update
+    update(path, section, SECTION)
 
 
 def main(argv=None):

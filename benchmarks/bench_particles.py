@@ -525,18 +525,8 @@ def markdown(result: dict, command: str) -> str:
 
 
 def update_results_md(path: Path, section: str):
-    head = "## Algorithm 1 (particles)"
-    if path.exists():
-        text = path.read_text()
-        if head in text:
-            start = text.index(head)
-            nxt = text.find("\n## ", start + len(head))
-            text = text[:start] + section.rstrip() + "\n" + (text[nxt:] if nxt >= 0 else "")
-        else:
-            text = text.rstrip() + "\n\n" + section
-    else:
-        text = "# Benchmark results\n\nMeasured figures of the benchmarks in this folder (see README.md).\n\n" + section
-    path.write_text(text.rstrip() + "\n")
+    from _common import update_results_md as update
+    update(path, section, "## Algorithm 1 (particles)")
 
 
 def main(argv=None):

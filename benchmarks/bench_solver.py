@@ -153,10 +153,8 @@ def _results_md(out):
     lines += ["", f"Active region: the same flow on the full DTM ({d[0]['dtm'][1]} x {d[0]['dtm'][0]} nodes) costs "
               f"{d[0]['ms_per_step']:.2f} ms/step, on a crop of about half its area ({d[1]['dtm'][1]} x {d[1]['dtm'][0]}) "
               f"{d[1]['ms_per_step']:.2f} ms/step (ratio {d[0]['ms_per_step'] / d[1]['ms_per_step']:.2f}).", ""]
-    path = HERE / "RESULTS.md"
-    text = path.read_text() if path.exists() else "# Benchmark results\n\n"
-    text = re.sub(r"## DAMPM solver\n.*?(?=\n## |\Z)", "", text, flags=re.S).rstrip() + "\n\n" + "\n".join(lines)
-    path.write_text(text + "\n")
+    from _common import update_results_md
+    update_results_md(HERE / "RESULTS.md", "\n".join(lines), "## DAMPM solver")
 
 
 if __name__ == "__main__":
