@@ -1,7 +1,7 @@
 """The compiled (numba) kernels agree with their numpy references to round-off, on random inputs.
 
 Covers :func:`dampm_kratos.kernels.interp.bilinear` (points inside and outside the node hull, cells
-with dx != dy, strided coordinate views), :func:`dampm_kratos.kernels.columns.lattice_positions`,
+with dx != dy, strided coordinate views),
 :func:`~dampm_kratos.kernels.columns.lattice_columns` (fused positions / areas / bilinear heights) and
 :func:`~dampm_kratos.kernels.columns.column_state`.
 """
@@ -119,19 +119,6 @@ def _mask(rng, rows, cols, p):
     m = (rng.random((rows, cols)) < p).astype(np.uint8)
     m[0, 0] = 1
     return m
-
-
-@pytest.mark.parametrize("seed", SEEDS)
-def test_lattice_positions_match_reference(seed):
-    rng = np.random.default_rng(300 + seed)
-    rows, cols = int(rng.integers(1, 60)), int(rng.integers(1, 60))
-    mask = _mask(rng, rows, cols, rng.uniform(0.1, 0.9))
-    xmin, ymax, s = rng.uniform(-1e4, 1e4), rng.uniform(-1e4, 1e4), rng.uniform(0.01, 20.0)
-    n = int(mask.sum())
-    got, ref = np.full((n, 2), np.nan), np.full((n, 2), np.nan)
-    kc.lattice_positions(mask, xmin, ymax, s, got)
-    kc.lattice_positions_reference(mask, xmin, ymax, s, ref)
-    _close(got, ref, abs(xmin) + abs(ymax) + s * (rows + cols))
 
 
 @pytest.mark.parametrize("seed", SEEDS)

@@ -73,19 +73,6 @@ def column_state_reference(height, area, density, k_earth, g, mass, volume, stre
 
 if numba is not None:
     @numba.njit(cache=True, nogil=True)
-    def _lattice_positions(mask, xmin, ymax, s, out):
-        rows, cols = mask.shape
-        p = 0
-        for r in range(rows):
-            y = ymax - (r + 0.5) * s
-            for c in range(cols):
-                if mask[r, c]:
-                    out[p, 0] = xmin + (c + 0.5) * s
-                    out[p, 1] = y
-                    p += 1
-        return out
-
-    @numba.njit(cache=True, nogil=True)
     def _lattice_columns(mask, xmin, ymax, s, field, gx0, gy0, gdx, gdy, interpolate, pos, area, height):
         rows, cols = mask.shape
         ny, nx = field.shape
@@ -126,13 +113,6 @@ if numba is not None:
             stress[p, 2] = 0.0
             ids[p] = id0 + p
             material[p] = material_id
-
-
-def lattice_positions(mask, xmin, ymax, s, out):
-    """Compiled :func:`lattice_positions_reference`."""
-    if numba is None:
-        return lattice_positions_reference(mask, xmin, ymax, s, out)
-    return _lattice_positions(np.ascontiguousarray(mask), float(xmin), float(ymax), float(s), out)
 
 
 def lattice_columns(mask, xmin, ymax, s, field, gx0, gy0, gdx, gdy, interpolate, pos, area, height):
