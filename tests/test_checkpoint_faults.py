@@ -287,18 +287,17 @@ def test_time_step_collapse_stops_with_checkpoint(case, tmp_path, capsys):
 
 def test_nan_stops_and_keeps_last_good_checkpoint(case, tmp_path, monkeypatch, capsys):
     out = tmp_path / "run"
-    real = mpm.g2p
+    real = mpm.g2p_accounted
     calls = {"n": 0}
     BAD_STEP = 12
 
     def g2p(pos, vel, *a, **k):
-        out_ = real(pos, vel, *a, **k)
         calls["n"] += 1
         if calls["n"] == BAD_STEP:
-            vel[len(vel) // 2, 0] = np.nan             # one particle's velocity goes bad in this step
-        return out_
+            vel[len(vel) // 2, 0] = np.nan             # one particle's velocity goes bad in this step's G2P
+        return real(pos, vel, *a, **k)
 
-    monkeypatch.setattr(mpm, "g2p", g2p)
+    monkeypatch.setattr(mpm, "g2p_accounted", g2p)
     assert dampm_run(case, out) == 2
     monkeypatch.undo()
     err = capsys.readouterr().err

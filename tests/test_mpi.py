@@ -212,9 +212,9 @@ def traced_set_bounds(self, axis, bounds):
     set_bounds(self, axis, bounds)
     log["rank"] = self.rank
     log["bounds"].append([int(axis)] + [int(b) for b in self.bounds])
-def traced_migrate(self, arrays, cell_index):
-    log["sent"].append(int((self.owner_of(cell_index) != self.rank).sum()))
-    return migrate(self, arrays, cell_index)
+def traced_migrate(self, send):
+    log["sent"].append(sum(len(d["id"]) for d in send if d is not None))
+    return migrate(self, send)
 D.MPIDecomposition.set_bounds, D.MPIDecomposition.migrate = traced_set_bounds, traced_migrate
 rc = main(sys.argv[1:])
 with open(os.environ["DAMPM_TRACE"] + f".{log['rank']}.json", "w") as fh:

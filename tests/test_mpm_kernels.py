@@ -4,9 +4,10 @@ Covers :func:`dampm_kratos.kernels.mpm.p2g`, :func:`~dampm_kratos.kernels.mpm.gr
 with and without the curvature term and the summed column areas, dry and empty nodes) and
 :func:`~dampm_kratos.kernels.mpm.g2p` (constant and Savage–Hutter active/passive earth pressure), for the
 linear (order 1) and quadratic B-spline (order 2) bases, on a local box offset inside a global terrain
-grid and on the interleaved (strided) node arrays the solver passes. Also: the identities the transfers
-must keep (partition of unity, internal forces summing to zero), :func:`stress_reference` against the
-stress G2P writes, and the implicit resistance solving its own equation.
+grid; :func:`~dampm_kratos.kernels.mpm.g2p_accounted` (G2P fused with the outflow and strip tests and the
+step's reductions) against the reference G2P followed by ``accounting_reference``. Also: the identities
+the transfers must keep (partition of unity, internal forces summing to zero), :func:`stress_reference`
+against the stress G2P writes, and the implicit resistance solving its own equation.
 """
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ import numpy as np
 import pytest
 
 from dampm_kratos.dampm.rheology import savage_hutter_k
-from dampm_kratos.kernels import mpm
+from dampm_kratos.kernels import basal, mpm
 
 needs_numba = pytest.mark.skipif(mpm.numba is None, reason="numba is not installed: only the references exist")
 
@@ -48,9 +49,8 @@ class State:
         self.dx, self.dy = rng.uniform(0.5, 3.0), rng.uniform(0.5, 3.0)
         self.gx0, self.gy0 = rng.uniform(-1e3, 1e3), rng.uniform(-1e3, 1e3)
         shape = (self.NY, self.NX)
-        self.dzdx = rng.normal(0.0, 0.6, shape)
-        self.dzdy = rng.normal(0.0, 0.6, shape)
-        self.hxx, self.hxy, self.hyy = (rng.normal(0.0, 0.05, shape) for _ in range(3))
+        self.slope = rng.normal(0.0, 0.6, shape + (2,))
+        self.hessian = rng.normal(0.0, 0.05, shape + (3,))
         # particles: local coordinates (in cells) in [1, n - 2] keep the 3 x 3 stencil inside the box
         fx = rng.uniform(1.0, self.nx - 2.0, n)
         fy = rng.uniform(1.0, self.ny - 2.0, n)
@@ -64,19 +64,15 @@ class State:
         self.mass = 1000.0 * self.volume * rng.uniform(0.9, 1.1, n)
         self.stress = rng.normal(0.0, 1e4, (n, 3))
 
-    def grids(self, k, interleaved):
-        """``k`` zeroed node arrays of the local box: separate, or strided views of one (ny, nx, k) array."""
-        if interleaved:
-            a = np.zeros((self.ny, self.nx, k))
-            return [a[..., c] for c in range(k)]
-        return [np.zeros((self.ny, self.nx)) for _ in range(k)]
+    def block(self, k):
+        """A zeroed (ny, nx, k) node block of the local box."""
+        return np.zeros((self.ny, self.nx, k))
 
 
-def _p2g(f, s, interleaved):
-    g = s.grids(7, interleaved)
-    f(s.pos, s.vel, s.mass, s.volume, s.area, s.stress, gx0=s.gx0, gy0=s.gy0, dx=s.dx, dy=s.dy, order=s.order,
-      grid_mass=g[0], grid_px=g[1], grid_py=g[2], grid_fx=g[3], grid_fy=g[4], grid_vol=g[5], grid_area=g[6])
-    return g
+def _p2g(f, s):
+    g = s.block(7)
+    f(s.pos, s.vel, s.mass, s.volume, s.area, s.stress, g, gx0=s.gx0, gy0=s.gy0, dx=s.dx, dy=s.dy, order=s.order)
+    return [g[..., k] for k in range(7)]
 
 
 # --- P2G -------------------------------------------------------------------------------------------------
@@ -84,12 +80,11 @@ def _p2g(f, s, interleaved):
 @needs_numba
 @pytest.mark.parametrize("order", ORDERS)
 @pytest.mark.parametrize("seed", SEEDS)
-@pytest.mark.parametrize("interleaved", [False, True])
-def test_p2g_matches_reference(seed, order, interleaved):
+def test_p2g_matches_reference(seed, order):
     s = State(seed, order)
-    ref = _p2g(mpm.p2g_reference, s, False)
-    got = _p2g(mpm.p2g, s, interleaved)
-    for name, a, b in zip(("mass", "px", "py", "fx", "fy", "vol", "area"), got, ref):
+    ref = _p2g(mpm.p2g_reference, s)
+    got = _p2g(mpm.p2g, s)
+    for name, a, b in zip(mpm.GRID_FIELDS, got, ref):
         assert close(a, b), name
 
 
@@ -99,7 +94,7 @@ def test_p2g_conserves(seed, order):
     """Partition of unity: the grid holds the particles' mass, momentum, volume and area; the internal
     forces sum to zero (Σ_i ∇w_i = 0)."""
     s = State(seed, order)
-    gm, gpx, gpy, gfx, gfy, gvol, garea = _p2g(mpm.p2g, s, True)
+    gm, gpx, gpy, gfx, gfy, gvol, garea = _p2g(mpm.p2g, s)
     assert math.isclose(gm.sum(), s.mass.sum(), rel_tol=1e-13)
     assert math.isclose(gvol.sum(), s.volume.sum(), rel_tol=1e-13)
     assert math.isclose(garea.sum(), s.area.sum(), rel_tol=1e-13)
@@ -107,17 +102,6 @@ def test_p2g_conserves(seed, order):
     assert math.isclose(gpy.sum(), s.mass @ s.vel[:, 1], rel_tol=1e-11, abs_tol=1e-9 * np.abs(s.mass) @ np.abs(s.vel[:, 1]))
     assert abs(gfx.sum()) <= 1e-11 * np.abs(gfx).sum()
     assert abs(gfy.sum()) <= 1e-11 * np.abs(gfy).sum()
-
-
-def test_p2g_without_area_accumulator():
-    """``grid_area`` is optional; the other accumulators do not depend on it."""
-    s = State(5, 2)
-    full = _p2g(mpm.p2g, s, False)
-    g = s.grids(6, False)
-    mpm.p2g(s.pos, s.vel, s.mass, s.volume, s.area, s.stress, gx0=s.gx0, gy0=s.gy0, dx=s.dx, dy=s.dy, order=2,
-            grid_mass=g[0], grid_px=g[1], grid_py=g[2], grid_fx=g[3], grid_fy=g[4], grid_vol=g[5])
-    for a, b in zip(g, full[:6]):
-        assert np.array_equal(a, b)
 
 
 # --- nodal update ------------------------------------------------------------------------------------------
@@ -142,14 +126,16 @@ def _node_state(s):
     return m, m * vx, m * vy, fx, fy, vol, cover
 
 
-def _grid_update(f, s, nodes, model, curvature, with_area, interleaved, dt=0.05):
+def _grid_update(f, s, nodes, model, curvature, with_area, dt=0.05):
     m, px, py, fx, fy, vol, cover = nodes
-    out = s.grids(4, interleaved)
-    f(m, px, py, fx, fy, vol, s.dzdx, s.dzdy, s.hxx, s.hxy, s.hyy, j0=s.j0, i0=s.i0, dt=dt, g=9.81, dx=s.dx,
-      dy=s.dy, rho=1000.0, model=model, mu=0.35, xi=400.0, tau_y=800.0, eta=(0.0 if model == mpm.VOELLMY else 60.0),
-      n_hb=(0.45 if s.order == 1 else 1.6), curvature=curvature, out_vx=out[0], out_vy=out[1], out_dvx=out[2],
-      out_dvy=out[3], grid_area=cover if with_area else None)
-    return out
+    if not with_area:   # every covered node fully covered: the thickness is Σ w V / (dx dy)
+        cover = np.where(m > 0, s.dx * s.dy, 0.0)
+    grid = np.stack([m, px, py, fx, fy, vol, cover], -1)
+    out = s.block(4)
+    f(grid, s.slope, s.hessian, out, j0=s.j0, i0=s.i0, dt=dt, g=9.81, dx=s.dx, dy=s.dy, rho=1000.0, model=model,
+      mu=0.35, xi=400.0, tau_y=800.0, eta=(0.0 if model == mpm.VOELLMY else 60.0),
+      n_hb=(0.45 if s.order == 1 else 1.6), curvature=curvature)
+    return [out[..., k] for k in range(4)]
 
 
 @needs_numba
@@ -161,33 +147,21 @@ def _grid_update(f, s, nodes, model, curvature, with_area, interleaved, dt=0.05)
 def test_grid_update_matches_reference(seed, model, order, curvature, with_area):
     s = State(100 * seed + order, order)
     nodes = _node_state(s)
-    ref = _grid_update(mpm.grid_update_reference, s, nodes, model, curvature, with_area, False)
-    got = _grid_update(mpm.grid_update, s, nodes, model, curvature, with_area, True)
-    for name, a, b in zip(("vx", "vy", "dvx", "dvy"), got, ref):
+    ref = _grid_update(mpm.grid_update_reference, s, nodes, model, curvature, with_area)
+    got = _grid_update(mpm.grid_update, s, nodes, model, curvature, with_area)
+    for name, a, b in zip(mpm.NODE_FIELDS, got, ref):
         assert close(a, b, 1e-11), name
     m = nodes[0]
     assert np.all(got[0][m == 0] == 0) and np.all(got[1][m == 0] == 0)
-
-
-def test_grid_update_area_default_is_full_cells():
-    """Without ``grid_area`` the rheology thickness is Σ w V / (dx dy), as with full cells passed."""
-    s = State(7, 2)
-    nodes = _node_state(s)
-    full = list(nodes)
-    full[6] = np.where(nodes[0] > 0, s.dx * s.dy, 0.0)
-    a = _grid_update(mpm.grid_update, s, nodes, mpm.VOELLMY, False, False, False)
-    b = _grid_update(mpm.grid_update, s, tuple(full), mpm.VOELLMY, False, True, False)
-    for x, y in zip(a, b):
-        assert close(x, y)
 
 
 def test_grid_update_resistance_never_reverses():
     """The implicit resistance only scales the trial velocity by a factor in [0, 1]."""
     s = State(11, 2)
     nodes = _node_state(s)
-    free = _grid_update(mpm.grid_update, s, nodes, mpm.FRICTIONLESS, True, True, False)
+    free = _grid_update(mpm.grid_update, s, nodes, mpm.FRICTIONLESS, True, True)
     for model in MODELS[1:]:
-        res = _grid_update(mpm.grid_update, s, nodes, model, True, True, False)
+        res = _grid_update(mpm.grid_update, s, nodes, model, True, True)
         dot = res[0] * free[0] + res[1] * free[1]
         assert np.all(dot >= -1e-12)
         assert np.all(np.hypot(res[0], res[1]) <= np.hypot(free[0], free[1]) * (1 + 1e-12))
@@ -201,7 +175,7 @@ def test_resist_solves_the_implicit_equation(model):
     for _ in range(200):
         V, a0, hn = rng.uniform(0.0, 20.0), rng.uniform(0.0, 5.0), rng.uniform(0.01, 3.0)
         n_hb = rng.uniform(0.2, 2.0)
-        Vn = mpm._resist(V, dt, a0, model, xi, eta, n_hb, rho, hn, g)
+        Vn = basal.resist(V, dt, a0, model, xi, eta, n_hb, rho, hn, g)
         R = V - dt * a0
         if R <= 0:
             assert Vn == 0.0
@@ -218,14 +192,11 @@ def test_resist_solves_the_implicit_equation(model):
 
 # --- G2P -----------------------------------------------------------------------------------------------------
 
-def _g2p(f, s, nodes, *, dt, flip, k_act, k_pass, interleaved):
+def _g2p(f, s, nodes, *, dt, flip, k_act, k_pass):
     pos, vel, area = s.pos.copy(), s.vel.copy(), s.area.copy()
     height, stress = np.empty(len(pos)), np.empty((len(pos), 3))
-    gv = s.grids(4, interleaved)
-    for a, b in zip(gv, nodes):
-        a[...] = b
-    f(pos, vel, s.volume, area, height, stress, s.dzdx, s.dzdy, *gv, gx0=s.gx0, gy0=s.gy0, dx=s.dx, dy=s.dy,
-      j0=s.j0, i0=s.i0, order=s.order, dt=dt, flip=flip, rho=1000.0, g=9.81, k_earth=0.8, k_act=k_act,
+    f(pos, vel, s.volume, area, height, stress, s.slope, np.stack(nodes, -1), gx0=s.gx0, gy0=s.gy0, dx=s.dx,
+      dy=s.dy, j0=s.j0, i0=s.i0, order=s.order, dt=dt, flip=flip, rho=1000.0, g=9.81, k_earth=0.8, k_act=k_act,
       k_pass=k_pass)
     return pos, vel, area, height, stress
 
@@ -234,8 +205,7 @@ def _g2p(f, s, nodes, *, dt, flip, k_act, k_pass, interleaved):
 @pytest.mark.parametrize("order", ORDERS)
 @pytest.mark.parametrize("seed", SEEDS)
 @pytest.mark.parametrize("earth", ["constant", "savage_hutter"])
-@pytest.mark.parametrize("interleaved", [False, True])
-def test_g2p_matches_reference(seed, order, earth, interleaved):
+def test_g2p_matches_reference(seed, order, earth):
     s = State(seed, order)
     rng = s.rng
     shape = (s.ny, s.nx)
@@ -243,8 +213,8 @@ def test_g2p_matches_reference(seed, order, earth, interleaved):
              rng.normal(0.0, 0.3, shape)]
     k_act, k_pass = savage_hutter_k(math.radians(35.0), math.radians(25.0)) if earth == "savage_hutter" else (-1.0, -1.0)
     kw = dict(dt=rng.uniform(0.001, 0.05), flip=rng.uniform(0.0, 1.0), k_act=k_act, k_pass=k_pass)
-    ref = _g2p(mpm.g2p_reference, s, nodes, interleaved=False, **kw)
-    got = _g2p(mpm.g2p, s, nodes, interleaved=interleaved, **kw)
+    ref = _g2p(mpm.g2p_reference, s, nodes, **kw)
+    got = _g2p(mpm.g2p, s, nodes, **kw)
     for name, a, b in zip(("position", "velocity", "area", "height", "stress"), got, ref):
         assert close(a, b), name
     if earth == "savage_hutter":   # both coefficients occur
@@ -258,12 +228,11 @@ def test_stress_reference_is_the_g2p_stress(order):
     same as :func:`stress_reference` (used for the initial state)."""
     s = State(21, order)
     zeros = [np.zeros((s.ny, s.nx))] * 4
-    pos, vel, area, height, stress = _g2p(mpm.g2p, s, zeros, dt=0.0, flip=1.0, k_act=-1.0, k_pass=-1.0,
-                                          interleaved=True)
+    pos, vel, area, height, stress = _g2p(mpm.g2p, s, zeros, dt=0.0, flip=1.0, k_act=-1.0, k_pass=-1.0)
     assert np.array_equal(pos, s.pos) and np.allclose(area, s.area, rtol=1e-15)
     assert np.allclose(height, s.volume / s.area, rtol=1e-15)
     ref = np.empty_like(stress)
-    mpm.stress_reference(s.pos, height, ref, s.dzdx, s.dzdy, gx0=s.gx0, gy0=s.gy0, dx=s.dx, dy=s.dy, j0=s.j0,
+    mpm.stress_reference(s.pos, height, ref, s.slope, gx0=s.gx0, gy0=s.gy0, dx=s.dx, dy=s.dy, j0=s.j0,
                          i0=s.i0, order=order, rho=1000.0, g=9.81, k_earth=0.8)
     assert close(stress, ref)
     assert np.all(stress[:, 2] == 0.0) and np.array_equal(stress[:, 0], stress[:, 1])
@@ -277,14 +246,77 @@ def test_g2p_uniform_field_is_exact(order):
     vx, vy, ax, ay, dt = 2.0, -1.5, 0.4, 0.3, 0.02
     nodes = [np.full((s.ny, s.nx), vx), np.full((s.ny, s.nx), vy), np.full((s.ny, s.nx), ax * dt),
              np.full((s.ny, s.nx), ay * dt)]
-    pos, vel, area, _, _ = _g2p(mpm.g2p, s, nodes, dt=dt, flip=0.7, k_act=-1.0, k_pass=-1.0, interleaved=False)
+    pos, vel, area, _, _ = _g2p(mpm.g2p, s, nodes, dt=dt, flip=0.7, k_act=-1.0, k_pass=-1.0)
     assert np.allclose(pos[:, 0], s.pos[:, 0] + dt * (vx - 0.5 * ax * dt), rtol=0, atol=1e-12)
     assert np.allclose(pos[:, 1], s.pos[:, 1] + dt * (vy - 0.5 * ay * dt), rtol=0, atol=1e-12)
     # the velocity is then rescaled to keep its surface-tangent speed on the terrain under the new position
     X0, Y0 = s.gx0 - s.i0 * s.dx, s.gy0 - s.j0 * s.dy
     u = np.column_stack([0.7 * (s.vel[:, 0] + ax * dt) + 0.3 * vx, 0.7 * (s.vel[:, 1] + ay * dt) + 0.3 * vy])
-    f = mpm._reprojection_factor(u, mpm._grad_bilinear_reference(s.dzdx, s.dzdy, s.pos, X0, Y0, s.dx, s.dy),
-                                 mpm._grad_bilinear_reference(s.dzdx, s.dzdy, pos, X0, Y0, s.dx, s.dy))
+    f = mpm._reprojection_factor(u, mpm._grad_bilinear_reference(s.slope, s.pos, X0, Y0, s.dx, s.dy),
+                                 mpm._grad_bilinear_reference(s.slope, pos, X0, Y0, s.dx, s.dy))
     assert np.allclose(vel[:, 0], f * u[:, 0], rtol=1e-12)
     assert np.allclose(vel[:, 1], f * u[:, 1], rtol=1e-12)
     assert np.allclose(area, s.area, rtol=1e-13)
+
+
+# --- G2P with the step's accounting ------------------------------------------------------------------------
+
+def _accounted(f_g2p, f_acc, s, nodes, flags, valid, own, axis, **kw):
+    pos, vel, area = s.pos.copy(), s.vel.copy(), s.area.copy()
+    height, stress = np.empty(len(pos)), np.empty((len(pos), 3))
+    X0, Y0 = s.gx0 - s.i0 * s.dx, s.gy0 - s.j0 * s.dy
+    common = dict(gx0=s.gx0, gy0=s.gy0, dx=s.dx, dy=s.dy, j0=s.j0, i0=s.i0, order=s.order, rho=1000.0, g=9.81,
+                  k_earth=0.8, **kw)
+    acc = dict(x0=X0, y0=Y0, nx=s.NX, ny=s.NY, edge=1, g_wave=9.81, axis=axis, own_lo=own[0], own_hi=own[1])
+    if f_acc is None:
+        st = f_g2p(pos, vel, s.mass, s.volume, area, height, stress, s.slope, np.stack(nodes, -1), valid, flags,
+                   **common, **acc)
+    else:
+        f_g2p(pos, vel, s.volume, area, height, stress, s.slope, np.stack(nodes, -1), **common)
+        st = f_acc(pos, vel, s.mass, height, valid, flags, dx=s.dx, dy=s.dy, **acc)
+    return st, pos, vel
+
+
+@needs_numba
+@pytest.mark.parametrize("order", ORDERS)
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("axis", [0, 1])
+def test_g2p_accounted_matches_reference(seed, order, axis):
+    """Fused G2P + accounting = reference G2P, then the reference accounting: the same flags (outflow off
+    the DTM edge and on nodata cells, non-finite particles, particles leaving the strip) and sums."""
+    s = State(seed + 40, order)
+    rng = s.rng
+    shape = (s.ny, s.nx)
+    # large nodal velocities carry particles across cells and off the DTM edge within one step
+    nodes = [rng.normal(0.0, 3.0, shape), rng.normal(0.0, 3.0, shape), rng.normal(0.0, 0.3, shape),
+             rng.normal(0.0, 0.3, shape)]
+    nodes[0][:, : s.nx // 3] -= 40.0 * s.dx
+    s.vel[5] = np.nan                                  # one non-finite particle
+    valid = rng.random((s.NY - 1, s.NX - 1)) > 0.1     # nodata cells
+    lo, n_box = (s.i0, s.nx) if axis == 0 else (s.j0, s.ny)
+    own = (lo + n_box // 3, lo + (2 * n_box) // 3)     # this rank's strip: a middle third of the box
+    kw = dict(dt=0.05, flip=0.8, k_act=-1.0, k_pass=-1.0)
+    fr, fg = np.empty(len(s.pos), np.uint8), np.empty(len(s.pos), np.uint8)
+    ref, rpos, rvel = _accounted(mpm.g2p_reference, mpm.accounting_reference, s, nodes, fr, valid, own, axis, **kw)
+    got, gpos, gvel = _accounted(mpm.g2p_accounted, None, s, nodes, fg, valid, own, axis, **kw)
+    assert np.array_equal(fr, fg)
+    for flag in (mpm.FLAG_KEEP, mpm.FLAG_GONE, mpm.FLAG_NONFINITE, mpm.FLAG_LEAVING):
+        assert np.any(fr == flag), flag                # every case occurs
+    fin = fr != mpm.FLAG_NONFINITE
+    assert close(gpos[fin], rpos[fin]) and close(gvel[fin], rvel[fin])
+    assert ref.shape == got.shape == (len(mpm.STATS),)
+    for name, a, b in zip(mpm.STATS, got, ref):
+        assert math.isclose(a, b, rel_tol=1e-12, abs_tol=1e-9), name
+    assert got[mpm.STATS.index("gone")] == np.count_nonzero(fr == mpm.FLAG_GONE)
+    kept = (fr == mpm.FLAG_KEEP) | (fr == mpm.FLAG_LEAVING)
+    assert math.isclose(got[0] + got[mpm.STATS.index("gone_mass")], s.mass[fin].sum(), rel_tol=1e-13)
+    assert math.isclose(got[0], s.mass[kept].sum(), rel_tol=1e-13)
+
+
+def test_column_stats_matches_reference():
+    s = State(77, 1)
+    s.pos[3, 0] = np.inf
+    a = mpm.column_stats(s.pos, s.vel, s.mass, s.height, 9.81)
+    b = mpm.column_stats_reference(s.pos, s.vel, s.mass, s.height, 9.81)
+    assert a[4] == b[4] == 1
+    assert np.allclose(a, b, rtol=1e-12)

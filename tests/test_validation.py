@@ -69,10 +69,10 @@ def nodal_fields(sol: Solver):
     The thickness is ``Σ w V / (dx dy)``, the field the solver writes as its thickness output.
     """
     t, p = sol.terrain, sol.p
-    acc = np.zeros((7, t.ny, t.nx))
-    mpm.p2g(p["position"], p["velocity"], p["mass"], p["volume"], p["area"], p["stress"], gx0=t.x0, gy0=t.y0,
-            dx=t.dx, dy=t.dy, order=sol.phys.order, grid_mass=acc[0], grid_px=acc[1], grid_py=acc[2],
-            grid_fx=acc[3], grid_fy=acc[4], grid_vol=acc[5], grid_area=acc[6])
+    grid = np.zeros((t.ny, t.nx, len(mpm.GRID_FIELDS)))
+    mpm.p2g(p["position"], p["velocity"], p["mass"], p["volume"], p["area"], p["stress"], grid, gx0=t.x0, gy0=t.y0,
+            dx=t.dx, dy=t.dy, order=sol.phys.order)
+    acc = np.moveaxis(grid, -1, 0)
     m = acc[0]
     safe = np.where(m > 0, m, 1.0)
     return acc[5] / (t.dx * t.dy), np.where(m > 0, acc[1] / safe, 0.0), np.where(m > 0, acc[2] / safe, 0.0)
@@ -351,7 +351,7 @@ def cone_case(mu=0.5, slope_ratio=1.0, *, R=20.0, dx=1.0, steps=200, order=2):
     vmax = 0.0
     for _ in range(steps):
         vmax = max(vmax, sol.advance()["max_speed"])
-    d = np.hypot(*(sol.p["position"] - pos0).T)
+    d = np.hypot(*(sol.p["position"][np.argsort(sol.p["id"])] - pos0[np.argsort(P["id"])]).T)
     return {"vmax": vmax, "dmax": float(d.max()), "dmean": float(d.mean()), "H": H, "R": R, "time": sol.time}
 
 

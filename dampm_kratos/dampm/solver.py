@@ -2,16 +2,20 @@
 
 A step (see docs/physics.md):
 
-1. global reductions: particle extent and CFL speed ``max(|v| + sqrt(g h))`` → time step and active box;
-2. strip boundaries from the global particle histogram (rebalancing) and **migrate** particles;
-3. **P2G** of mass, momentum, volume, area and internal force on the local box; **halo sum**;
+1. time step and active box from the CFL speed ``max(|v| + sqrt(K g h))`` and the particle extent,
+   reduced over the ranks at the end of the previous step;
+2. strip boundaries from the global particle histogram (rebalancing, every ``REBALANCE_EVERY``
+   steps) and **migrate** the particles that G2P flagged as having left this rank's strip;
+3. **P2G** of mass, momentum, internal force, volume and area into one node block; **halo sum**;
 4. nodal update (gravity along the terrain, surface constraint, implicit basal resistance);
    **ghost fill**;
-5. **G2P**: velocity (PIC/FLIP), position, area, thickness, stress;
-6. material that left the DTM (or reached nodata) is removed and booked as outflow;
+5. **G2P**: velocity (PIC/FLIP), position, area, thickness, stress; in the same pass each particle is
+   flagged (kept, off the DTM or on nodata, non-finite, left the strip) and the kept ones reduced;
+6. material that left the DTM is removed and booked as outflow; two reductions (sums, maxima);
 7. peak fields and the time-series row.
 
-The physics sees only the :class:`~dampm_kratos.parallel.Decomposition` interface.
+The physics sees only the :class:`~dampm_kratos.parallel.Decomposition` interface. The particles live
+in a :class:`~dampm_kratos.particles.store.ParticleStore` (removal and arrival cost what they move).
 """
 from __future__ import annotations
 
@@ -25,6 +29,9 @@ from ..kernels import mpm
 from ..parallel.decomposition import HALO, SerialDecomposition, strip_bounds
 from ..particles.particleset import ParticleSet
 from ..particles.schema import COLUMNS
+from ..particles.store import ParticleStore
+
+_ST = {name: k for k, name in enumerate(mpm.STATS)}
 
 #: smallest strip width in cells (halos reach only the next strip)
 MIN_STRIP = 2 * HALO + 1
@@ -44,14 +51,15 @@ class SolverFault(DampmError):
 
 @dataclasses.dataclass
 class TerrainFields:
-    """Terrain arrays the kernels read: gradient, Hessian and the valid-cell mask of the DTM grid."""
+    """Terrain arrays the kernels read, on the whole DTM grid (nodes).
 
-    dzdx: np.ndarray
-    dzdy: np.ndarray
-    hxx: np.ndarray
-    hxy: np.ndarray
-    hyy: np.ndarray
-    valid_cell: np.ndarray   # (ny-1, nx-1): all four nodes hold data
+    ``slope`` (ny, nx, 2): ∂Z/∂x, ∂Z/∂y; ``hessian`` (ny, nx, 3): Z_xx, Z_xy (symmetrised), Z_yy [1/m];
+    ``valid_cell`` (ny-1, nx-1): all four nodes of the cell hold data.
+    """
+
+    slope: np.ndarray
+    hessian: np.ndarray
+    valid_cell: np.ndarray
 
     @classmethod
     def from_terrain(cls, t):
@@ -59,8 +67,9 @@ class TerrainFields:
         hyy, _ = np.gradient(t.dzdy, t.dy, t.dx)
         v = t.valid
         vc = v[:-1, :-1] & v[1:, :-1] & v[:-1, 1:] & v[1:, 1:]
-        return cls(np.ascontiguousarray(t.dzdx), np.ascontiguousarray(t.dzdy), np.ascontiguousarray(hxx),
-                   np.ascontiguousarray(0.5 * (hxy + np.gradient(t.dzdy, t.dx, axis=1))), np.ascontiguousarray(hyy), vc)
+        hess = np.stack([hxx, 0.5 * (hxy + np.gradient(t.dzdy, t.dx, axis=1)), hyy], -1)
+        return cls(np.ascontiguousarray(np.stack([t.dzdx, t.dzdy], -1), dtype=np.float64),
+                   np.ascontiguousarray(hess, dtype=np.float64), np.ascontiguousarray(vc))
 
 
 @dataclasses.dataclass
@@ -107,7 +116,7 @@ class Solver:
         self.tf = TerrainFields.from_terrain(terrain)
         self.phys = physics
         self.dec = decomposition or SerialDecomposition()
-        self.p = particles
+        self.p = particles           # into a ParticleStore (see the property)
         self.time = float(time)
         self.step_count = int(step)
         self.outflow_mass = float(outflow_mass)
@@ -116,19 +125,23 @@ class Solver:
         self.arrival_threshold = arrival_threshold
         self.dt = 0.0
         self.box = None
-        self._stats = None
         self._bounds_step = None
         # gravity-wave speed sqrt(K g h): the CFL condition uses the largest earth-pressure coefficient
         self._g_wave = physics.g * max(1.0, physics.k_earth, physics.k_pass)
         if initial_stress:
             self._initial_stress()
 
-    # --- helpers ---------------------------------------------------------------------------------
-    def _cells(self, pos):
-        t = self.terrain
-        ci = np.floor((pos[:, 0] - t.x0) / t.dx).astype(np.int64)
-        cj = np.floor((pos[:, 1] - t.y0) / t.dy).astype(np.int64)
-        return cj, ci
+    # --- particles --------------------------------------------------------------------------------
+    @property
+    def p(self) -> ParticleSet:
+        """This rank's particles (views into the store; valid until the next step)."""
+        return self._store.view()
+
+    @p.setter
+    def p(self, particles: ParticleSet):
+        self._store = ParticleStore(particles, extra={"flags": np.uint8})
+        self._ext = None        # global CFL speed, extent and count, from the last step's reductions
+        self._leaving = 0       # particles flagged as having left their strip, over all ranks
 
     def _initial_stress(self):
         """σ = −P I from the current thickness and slope (the generator's flat-ground value is replaced)."""
@@ -136,36 +149,25 @@ class Solver:
         if not len(self.p):
             return
         ph = self.phys
-        pos = self.p["position"]
-        mpm.stress_reference(pos, self.p["height"], self.p["stress"], self.tf.dzdx, self.tf.dzdy,
-                             gx0=t.x0, gy0=t.y0, dx=t.dx, dy=t.dy, j0=0, i0=0, order=1, rho=ph.rho, g=ph.g,
+        p = self.p
+        mpm.stress_reference(p["position"], p["height"], p["stress"], self.tf.slope, gx0=t.x0, gy0=t.y0, dx=t.dx,
+                             dy=t.dy, j0=0, i0=0, order=1, rho=ph.rho, g=ph.g,
                              k_earth=ph.k_earth if ph.k_act < 0 else 1.0)
-
-    def remove_outside(self):
-        """Remove particles off the DTM (or on nodata cells); returns the mass removed on this rank."""
-        if not len(self.p):
-            return 0.0
-        t = self.terrain
-        keep = np.empty(len(self.p), dtype=np.bool_)
-        gone, bad = mpm.outside(self.p["position"], t.x0, t.y0, t.dx, t.dy, t.nx, t.ny, EDGE, self.tf.valid_cell,
-                                keep)
-        if bad:
-            return float("nan")   # reported as a fault by _row, never booked as outflow
-        if not gone:
-            return 0.0
-        out = float(self.p["mass"][~keep].sum())
-        self.p = self.p.subset(keep)
-        return out
 
     # --- reductions ------------------------------------------------------------------------------
     def _extent_and_speed(self):
-        """Global CFL speed, extent and count ``[speed, -xmin, xmax, -ymin, ymax, count]`` (one max-reduction)."""
-        if self._stats is None:
-            self._stats = mpm.column_stats(self.p["position"], self.p["velocity"], self.p["mass"],
-                                           self.p["height"], self._g_wave)
-        st = self._stats
-        loc = np.array([st[6], -st[7], st[8], -st[9], st[10], float(len(self.p))])
-        return self.dec.allreduce(loc, "max")
+        """Global CFL speed, extent and count ``[speed, -xmin, xmax, -ymin, ymax, count]``.
+
+        From the reductions at the end of the previous step; computed afresh (two reductions) only for a
+        new particle state (the first step, a restart).
+        """
+        if self._ext is None:
+            p = self.p
+            st = mpm.column_stats(p["position"], p["velocity"], p["mass"], p["height"], self._g_wave)
+            mx = self.dec.allreduce(np.array([st[6], -st[7], st[8], -st[9], st[10]]), "max")
+            count = self.dec.allreduce(np.array([float(len(p))]), "sum")
+            self._ext = np.concatenate([mx, count])
+        return self._ext
 
     def active_box(self, ext):
         """Node box ``(j0, j1, i0, i1)`` (half-open) under the particles, with margin."""
@@ -180,8 +182,9 @@ class Solver:
         """Strip bounds along the longer axis from the global histogram of particle cells; migrate.
 
         The strips are recut every ``REBALANCE_EVERY`` steps (or sooner when the active box squeezes a
-        strip below ``MIN_STRIP`` cells); in between only the outer bounds follow the active box, and the
-        particles that crossed a bound migrate.
+        strip below ``MIN_STRIP`` cells), and then every particle goes to the owner of its cell; in
+        between only the outer bounds follow the active box, and only the particles that the last G2P
+        flagged as having crossed a bound migrate (when there are any on some rank).
         """
         dec = self.dec
         j0, j1, i0, i1 = act
@@ -199,9 +202,6 @@ class Solver:
                                   f"(each strip needs {MIN_STRIP} nodes)")
             hi = min(n_ax, lo + need)
             lo = hi - need
-        t = self.terrain
-        pos = self.p["position"]
-        c = (np.floor((pos[:, 0] - t.x0) / t.dx) if axis == 0 else np.floor((pos[:, 1] - t.y0) / t.dy)).astype(np.int64)
         if not due:
             b = dec.bounds.copy()
             b[0], b[-1] = lo, hi
@@ -210,15 +210,36 @@ class Solver:
             else:
                 due = True
         if due:
+            c = self._axis_cells(axis, slice(None))
             hist = np.bincount(np.clip(c - lo, 0, hi - lo - 1), minlength=hi - lo).astype(np.int64)
             hist = dec.allreduce(hist, "sum")
             dec.set_bounds(axis, strip_bounds(hist, lo, hi, dec.size, MIN_STRIP))
             self._bounds_step = self.step_count
-        arrays = {k: a for k, a in self.p.items()}
-        moved = dec.migrate(arrays, c)
-        if moved is not arrays:
-            self.p = ParticleSet(COLUMNS, moved)
-            self._stats = None
+            owner = dec.owner_of(c)
+            out = np.flatnonzero(owner != dec.rank)
+            self._migrate(out, owner[out])
+        elif self._leaving:
+            out = np.flatnonzero(self._store.extra("flags") == mpm.FLAG_LEAVING)
+            dest = dec.owner_of(self._axis_cells(axis, out))
+            stay = dest == dec.rank          # (a bound cannot move between recuts: none, but be safe)
+            self._migrate(out[~stay], dest[~stay])
+
+    def _axis_cells(self, axis, index):
+        """Global cell index along ``axis`` of the particles ``index`` (the kernels' rounding)."""
+        t = self.terrain
+        x = self.p["position"][index, axis]
+        return np.floor((x - (t.x0, t.y0)[axis]) / (t.dx, t.dy)[axis]).astype(np.int64)
+
+    def _migrate(self, out, dest):
+        """Send the particles ``out`` to the ranks ``dest`` and take in the arrivals (collective)."""
+        send = [None] * self.dec.size
+        for r in np.unique(dest):
+            send[int(r)] = self._store.take(out[dest == r])
+        got = self.dec.migrate(send)
+        self._store.remove(out)
+        for d in got:
+            self._store.append(d)
+        self._leaving = 0
 
     def local_box(self, act):
         """This rank's grid box ``(j0, i0, ny, nx)`` in global node indices."""
@@ -261,38 +282,37 @@ class Solver:
         self.box = box = self.local_box(act)
         j0, i0, ny, nx = box
         gx0, gy0 = t.x0 + i0 * t.dx, t.y0 + j0 * t.dy
-        # interleaved node layout (one cache line per node); the kernels get strided views
-        Gi = np.zeros((ny, nx, 7))
-        G = [Gi[..., k] for k in range(7)]
-        gm, gpx, gpy, gfx, gfy, gvol, garea = G
+        grid = np.zeros((ny, nx, len(mpm.GRID_FIELDS)))     # interleaved: one cache line per node
         p = self.p
         pos, vel = p["position"], p["velocity"]
-        mpm.p2g(pos, vel, p["mass"], p["volume"], p["area"], p["stress"], gx0=gx0, gy0=gy0, dx=t.dx, dy=t.dy,
-                order=ph.order, grid_mass=gm, grid_px=gpx, grid_py=gpy, grid_fx=gfx, grid_fy=gfy, grid_vol=gvol,
-                grid_area=garea)
-        self.dec.halo_sum(G, box)
-        Vi = np.empty((ny, nx, 4))
-        V = [Vi[..., k] for k in range(4)]
-        mpm.grid_update(gm, gpx, gpy, gfx, gfy, gvol, tf.dzdx, tf.dzdy, tf.hxx, tf.hxy, tf.hyy, j0=j0, i0=i0,
-                        dt=dt, g=ph.g, dx=t.dx, dy=t.dy, rho=ph.rho, model=ph.model, mu=ph.mu, xi=ph.xi,
-                        tau_y=ph.tau_y, eta=ph.eta, n_hb=ph.n_hb, curvature=ph.curvature,
-                        out_vx=V[0], out_vy=V[1], out_dvx=V[2], out_dvy=V[3], grid_area=garea)
-        self.dec.ghost_fill(V, box)
-        mpm.g2p(pos, vel, p["volume"], p["area"], p["height"], p["stress"], tf.dzdx, tf.dzdy, V[0], V[1], V[2],
-                V[3], gx0=gx0, gy0=gy0, dx=t.dx, dy=t.dy, j0=j0, i0=i0, order=ph.order, dt=dt, flip=ph.flip,
-                rho=ph.rho, g=ph.g, k_earth=ph.k_earth, k_act=ph.k_act, k_pass=ph.k_pass)
+        mpm.p2g(pos, vel, p["mass"], p["volume"], p["area"], p["stress"], grid, gx0=gx0, gy0=gy0, dx=t.dx,
+                dy=t.dy, order=ph.order)
+        self.dec.halo_sum(grid, box)
+        nodes = np.empty((ny, nx, len(mpm.NODE_FIELDS)))
+        mpm.grid_update(grid, tf.slope, tf.hessian, nodes, j0=j0, i0=i0, dt=dt, g=ph.g, dx=t.dx, dy=t.dy,
+                        rho=ph.rho, model=ph.model, mu=ph.mu, xi=ph.xi, tau_y=ph.tau_y, eta=ph.eta, n_hb=ph.n_hb,
+                        curvature=ph.curvature)
+        self.dec.ghost_fill(nodes, box)
+        own_lo, own_hi = self.dec.own_limits()
+        flags = self._store.extra("flags")
+        st = mpm.g2p_accounted(pos, vel, p["mass"], p["volume"], p["area"], p["height"], p["stress"], tf.slope,
+                               nodes, tf.valid_cell, flags, gx0=gx0, gy0=gy0, dx=t.dx, dy=t.dy, j0=j0, i0=i0,
+                               order=ph.order, dt=dt, flip=ph.flip, rho=ph.rho, g=ph.g, k_earth=ph.k_earth,
+                               k_act=ph.k_act, k_pass=ph.k_pass, x0=t.x0, y0=t.y0, nx=t.nx, ny=t.ny, edge=EDGE,
+                               g_wave=self._g_wave, axis=self.dec.axis, own_lo=own_lo, own_hi=own_hi)
         self.time += dt
         self.step_count += 1
         self.dt = dt
-        self._peaks(gm, gvol, V, box)
-        gone = self.remove_outside()
-        return self._row(gone)
+        self._peaks(grid, nodes, box)
+        if st[_ST["gone"]] and not st[_ST["nonfinite"]]:
+            self._store.remove(np.flatnonzero(flags == mpm.FLAG_GONE))
+        return self._row(st)
 
-    def _peaks(self, gm, gvol, V, box):
+    def _peaks(self, grid, nodes, box):
         j0, i0, ny, nx = box
         t = self.terrain
-        h = gvol / (t.dx * t.dy)
-        sp = np.hypot(V[0], V[1])
+        h = grid[..., 5] / (t.dx * t.dy)
+        sp = np.hypot(nodes[..., 0], nodes[..., 1])
         sl = (slice(j0, j0 + ny), slice(i0, i0 + nx))
         pk = self.peaks
         np.maximum(pk.thickness[sl], h, out=pk.thickness[sl])
@@ -305,22 +325,28 @@ class Solver:
         new = (h >= self.arrival_threshold) & ~np.isfinite(arr)
         arr[new] = self.time
 
-    def _row(self, gone_local):
-        st = mpm.column_stats(self.p["position"], self.p["velocity"], self.p["mass"], self.p["height"], self._g_wave)
-        self._stats = st  # the next step's CFL speed and extent come from the same pass
-        bad = st[4] + (1.0 if not math.isfinite(gone_local) else 0.0)
-        sums = self.dec.allreduce(np.array([st[0], st[1], 0.0 if bad else gone_local, bad, st[2], st[3]]), "sum")
-        mx = self.dec.allreduce(np.array([st[5]]), "max")
-        self.outflow_mass += sums[2]
+    def _row(self, st):
+        """Reduce this step's accounting over the ranks (one sum, one max); the time-series row."""
+        bad = st[_ST["nonfinite"]]
+        sums = self.dec.allreduce(np.array([st[_ST["mass"]], st[_ST["kinetic_energy"]],
+                                            0.0 if bad else st[_ST["gone_mass"]], bad, st[_ST["mx"]], st[_ST["my"]],
+                                            st[_ST["leaving"]], float(len(self.p))]), "sum")
+        mx = self.dec.allreduce(np.array([st[_ST["max_wave_speed"]], -st[_ST["xmin"]], st[_ST["xmax"]],
+                                          -st[_ST["ymin"]], st[_ST["ymax"]], st[_ST["max_speed"]]]), "max")
         if sums[3] > 0:
+            self._ext = None
             raise SolverFault(f"non-finite state at t = {self.time:.4g} s (step {self.step_count}): "
                               f"{int(sums[3])} particles", details=self._nonfinite())
+        self.outflow_mass += sums[2]
+        # the next step's time step and active box come from the same reductions
+        self._ext = np.concatenate([mx[:5], sums[7:8]])
+        self._leaving = int(sums[6])
         mass = sums[0]
         ke = sums[1]
         self.peak_ke = max(self.peak_ke, ke)
         cx, cy = (sums[4] / mass, sums[5] / mass) if mass > 0 else (float("nan"), float("nan"))
         return {"time": self.time, "dt": self.dt, "step": self.step_count, "mass": mass,
-                "outflow": self.outflow_mass, "kinetic_energy": ke, "max_speed": float(mx[0]),
+                "outflow": self.outflow_mass, "kinetic_energy": ke, "max_speed": float(mx[5]),
                 "centroid_x": cx, "centroid_y": cy}
 
     def _fastest(self):

@@ -15,7 +15,7 @@ exchanges, by name:
 - :meth:`Decomposition.ghost_fill` before grid-to-particle: owners send the updated values of their
   nodes into the neighbours' halo nodes;
 - :meth:`Decomposition.migrate` after the position update: particles that left the strip go to the
-  rank that owns their new cell.
+  rank that owns their new cell (G2P flags them as it moves them; the solver packs only those).
 
 Global reductions (:meth:`allreduce`) are correct on ranks that hold no particles. Physics code sees
 only this interface; :class:`SerialDecomposition` is the one-rank implementation whose exchanges do
@@ -105,14 +105,20 @@ class Decomposition:
         """``[b_r, b_{r+1})`` of this rank."""
         return int(self.bounds[self.rank]), int(self.bounds[self.rank + 1])
 
+    def own_limits(self):
+        """Ownership limits along the strip axis: ``own_range`` with the outer ends open (±2⁶²), since
+        the first and last strips also own whatever lies beyond the active box."""
+        lo, hi = self.own_range()
+        return (lo if self.rank > 0 else -(2 ** 62)), (hi if self.rank < self.size - 1 else 2 ** 62)
+
     # --- the three exchanges -----------------------------------------------------------------------
-    def halo_sum(self, arrays, box):
+    def halo_sum(self, block: np.ndarray, box):
         raise NotImplementedError
 
-    def ghost_fill(self, arrays, box):
+    def ghost_fill(self, block: np.ndarray, box):
         raise NotImplementedError
 
-    def migrate(self, arrays: dict, cell_index: np.ndarray) -> dict:
+    def migrate(self, send: list) -> list:
         raise NotImplementedError
 
 
@@ -132,14 +138,14 @@ class SerialDecomposition(Decomposition):
     def gather(self, obj, root=0):
         return [obj]
 
-    def halo_sum(self, arrays, box):
+    def halo_sum(self, block, box):
         return None
 
-    def ghost_fill(self, arrays, box):
+    def ghost_fill(self, block, box):
         return None
 
-    def migrate(self, arrays, cell_index):
-        return arrays
+    def migrate(self, send):
+        return [d for d in send if d is not None]
 
 
 class MPIDecomposition(Decomposition):
@@ -183,85 +189,54 @@ class MPIDecomposition(Decomposition):
             return (slice(None), slice(lo_nodes - i0, hi_nodes - i0))
         return (slice(lo_nodes - j0, hi_nodes - j0), slice(None))
 
-    def halo_sum(self, arrays, box):
-        """Add the halo-node accumulations into the owners' nodes (neighbours only)."""
-        lo, hi = self.own_range()
-        left, right = self.rank - 1, self.rank + 1
-        reqs = []
-        bufs = {}
-        # what I send: my halo nodes [lo-HALO, lo) to the left, [hi, hi+HALO) to the right
-        send_l = np.stack([a[self._slices(box, lo - HALO, lo)] for a in arrays]) if left >= 0 else None
-        send_r = np.stack([a[self._slices(box, hi, hi + HALO)] for a in arrays]) if right < self.size else None
-        recv_l = np.empty_like(send_r if send_r is not None else send_l) if left >= 0 else None
-        recv_r = np.empty_like(send_l if send_l is not None else send_r) if right < self.size else None
-        if left >= 0:
-            recv_l = np.empty_like(np.stack([a[self._slices(box, lo, lo + HALO)] for a in arrays]))
-            reqs.append(self.comm.Isend(np.ascontiguousarray(send_l), dest=left, tag=11))
-            reqs.append(self.comm.Irecv(recv_l, source=left, tag=12))
-        if right < self.size:
-            recv_r = np.empty_like(np.stack([a[self._slices(box, hi - HALO, hi)] for a in arrays]))
-            reqs.append(self.comm.Isend(np.ascontiguousarray(send_r), dest=right, tag=12))
-            reqs.append(self.comm.Irecv(recv_r, source=right, tag=11))
-        self._MPI.Request.Waitall(reqs)
-        # the left neighbour's right halo covers my first HALO owned nodes, and vice versa
-        if left >= 0:
-            for a, r in zip(arrays, recv_l):
-                a[self._slices(box, lo, lo + HALO)] += r
-        if right < self.size:
-            for a, r in zip(arrays, recv_r):
-                a[self._slices(box, hi - HALO, hi)] += r
-        del bufs
+    def halo_sum(self, block, box):
+        """Add the halo-node accumulations into the owners' nodes (neighbours only).
 
-    def ghost_fill(self, arrays, box):
-        """Overwrite halo nodes with the owners' values."""
-        lo, hi = self.own_range()
-        left, right = self.rank - 1, self.rank + 1
-        reqs = []
-        if left >= 0:
-            send_l = np.ascontiguousarray(np.stack([a[self._slices(box, lo, lo + HALO)] for a in arrays]))
-            recv_l = np.empty_like(send_l)
-            reqs.append(self.comm.Isend(send_l, dest=left, tag=21))
-            reqs.append(self.comm.Irecv(recv_l, source=left, tag=22))
-        if right < self.size:
-            send_r = np.ascontiguousarray(np.stack([a[self._slices(box, hi - HALO, hi)] for a in arrays]))
-            recv_r = np.empty_like(send_r)
-            reqs.append(self.comm.Isend(send_r, dest=right, tag=22))
-            reqs.append(self.comm.Irecv(recv_r, source=right, tag=21))
-        self._MPI.Request.Waitall(reqs)
-        if left >= 0:
-            for a, r in zip(arrays, recv_l):
-                a[self._slices(box, lo - HALO, lo)] = r
-        if right < self.size:
-            for a, r in zip(arrays, recv_r):
-                a[self._slices(box, hi, hi + HALO)] = r
-
-    def migrate(self, arrays, cell_index):
-        """Send each particle to the rank owning its cell; returns this rank's arrays (same keys).
-
-        Only the particles that leave are packed and sent; when none leaves anywhere the arrays are
-        returned untouched (no copy).
+        ``block`` is the local node block, shape (ny, nx, k): all k fields go in one message.
         """
-        owner = self.owner_of(cell_index)
-        mine = owner == self.rank
-        n_out = int(len(owner) - np.count_nonzero(mine))
-        # every rank takes part in the reduction (a short-circuit here would deadlock)
-        if self.allreduce(n_out, "sum") == 0:
-            return arrays
-        send = [None] * self.size
-        if n_out:
-            out_idx = np.flatnonzero(~mine)
-            dest = owner[out_idx]
-            for r in np.unique(dest):
-                idx = out_idx[dest == r]
-                send[int(r)] = {k: a[idx] for k, a in arrays.items()}
-        recv = self.comm.alltoall(send)
-        got = [d for d in recv if d is not None]
-        if not n_out and not got:
-            return arrays
-        kept = {k: (a[mine] if n_out else a) for k, a in arrays.items()}
-        if not got:
-            return kept
-        return {k: np.concatenate([kept[k]] + [d[k] for d in got]) for k in arrays}
+        lo, hi = self.own_range()
+        left, right = self.rank - 1, self.rank + 1
+        reqs, recv = [], []
+        # what I send: my halo nodes [lo-HALO, lo) to the left, [hi, hi+HALO) to the right; the left
+        # neighbour's right halo covers my first HALO owned nodes, and vice versa
+        if left >= 0:
+            r = np.empty_like(block[self._slices(box, lo, lo + HALO)])
+            reqs.append(self.comm.Isend(np.ascontiguousarray(block[self._slices(box, lo - HALO, lo)]), dest=left, tag=11))
+            reqs.append(self.comm.Irecv(r, source=left, tag=12))
+            recv.append((self._slices(box, lo, lo + HALO), r))
+        if right < self.size:
+            r = np.empty_like(block[self._slices(box, hi - HALO, hi)])
+            reqs.append(self.comm.Isend(np.ascontiguousarray(block[self._slices(box, hi, hi + HALO)]), dest=right, tag=12))
+            reqs.append(self.comm.Irecv(r, source=right, tag=11))
+            recv.append((self._slices(box, hi - HALO, hi), r))
+        self._MPI.Request.Waitall(reqs)
+        for sl, r in recv:
+            block[sl] += r
+
+    def ghost_fill(self, block, box):
+        """Overwrite halo nodes with the owners' values (``block`` as in :meth:`halo_sum`)."""
+        lo, hi = self.own_range()
+        left, right = self.rank - 1, self.rank + 1
+        reqs, recv = [], []
+        if left >= 0:
+            r = np.empty_like(block[self._slices(box, lo - HALO, lo)])
+            reqs.append(self.comm.Isend(np.ascontiguousarray(block[self._slices(box, lo, lo + HALO)]), dest=left, tag=21))
+            reqs.append(self.comm.Irecv(r, source=left, tag=22))
+            recv.append((self._slices(box, lo - HALO, lo), r))
+        if right < self.size:
+            r = np.empty_like(block[self._slices(box, hi, hi + HALO)])
+            reqs.append(self.comm.Isend(np.ascontiguousarray(block[self._slices(box, hi - HALO, hi)]), dest=right, tag=22))
+            reqs.append(self.comm.Irecv(r, source=right, tag=21))
+            recv.append((self._slices(box, hi, hi + HALO), r))
+        self._MPI.Request.Waitall(reqs)
+        for sl, r in recv:
+            block[sl] = r
+
+    def migrate(self, send):
+        """Exchange particles: ``send[r]`` (a dict of arrays, or None) goes to rank r; returns the dicts
+        received. Collective: every rank calls it in the same step (the solver decides from a global count)."""
+        got = self.comm.alltoall(send)
+        return [d for d in got if d is not None and len(next(iter(d.values())))]
 
 
 def make_decomposition(use_mpi: bool | None = None) -> Decomposition:

@@ -1,0 +1,478 @@
+"""Compiled (numba) versions of the DAMPM kernels of :mod:`dampm_kratos.kernels.mpm`.
+
+Each kernel has two specialisations, linear (``_o1``, 2 x 2 stencil) and quadratic B-spline (``_o2``,
+3 x 3), written with scalar locals only (no per-call scratch arrays the compiler must assume aliased)
+so that the stencil loops unroll and the weights stay in registers. The grid is one interleaved block
+(:data:`~dampm_kratos.kernels.mpm.GRID_FIELDS` on the last axis: one cache line per node) and the
+terrain gradient another (``slope[..., 0:2]``). G2P optionally ends with the step's accounting (outflow
+test, strip test, reductions) on the values it just wrote, so a step reads the particles twice, not
+four times. Call them through :mod:`~dampm_kratos.kernels.mpm`, whose numpy references define them.
+
+``FASTMATH`` allows reassociation and contraction but not ``nnan``/``ninf``: the finiteness tests of
+the accounting must not be optimised away.
+"""
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from .basal import COULOMB, FRICTIONLESS, H_DRY, VOELLMY, resist
+
+FASTMATH = {"nsz", "arcp", "contract", "afn", "reassoc"}
+_resist = numba.njit(cache=True, inline="always")(resist)
+_jit = numba.njit(cache=True, nogil=True, fastmath=FASTMATH)
+_inline = numba.njit(cache=True, inline="always", fastmath=FASTMATH)
+
+
+@_inline
+def _grad_clamped(slope, x, y, X0, Y0, idx, idy):
+    """Bilinear ∇Z at ``(x, y)`` on the global grid (origin ``X0, Y0``), clamped to the node hull."""
+    ny, nx = slope.shape[0], slope.shape[1]
+    fx = min(max((x - X0) * idx, 0.0), nx - 1.0)
+    fy = min(max((y - Y0) * idy, 0.0), ny - 1.0)
+    i = min(int(fx), nx - 2)
+    j = min(int(fy), ny - 2)
+    tx = fx - i
+    ty = fy - j
+    gx = ((1 - tx) * (1 - ty) * slope[j, i, 0] + tx * (1 - ty) * slope[j, i + 1, 0]
+          + (1 - tx) * ty * slope[j + 1, i, 0] + tx * ty * slope[j + 1, i + 1, 0])
+    gy = ((1 - tx) * (1 - ty) * slope[j, i, 1] + tx * (1 - ty) * slope[j, i + 1, 1]
+          + (1 - tx) * ty * slope[j + 1, i, 1] + tx * ty * slope[j + 1, i + 1, 1])
+    return gx, gy
+
+
+@_inline
+def _classify(x, y, ux, uy, h, valid_cell, x0, y0, dx, dy, nx, ny, edge, axis, own_lo, own_hi):
+    """Flag of a particle after its update (see ``mpm.accounting_reference``)."""
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(ux) and math.isfinite(uy)
+            and math.isfinite(h)):
+        return 2
+    ci = math.floor((x - x0) / dx)
+    cj = math.floor((y - y0) / dy)
+    if ci < edge or ci > nx - 2 - edge or cj < edge or cj > ny - 2 - edge:
+        return 1
+    if not valid_cell[int(cj), int(ci)]:
+        return 1
+    c = ci if axis == 0 else cj
+    if c < own_lo or c >= own_hi:
+        return 3
+    return 0
+
+
+@_inline
+def _w2(f):
+    b = math.floor(f - 0.5)
+    d = f - b
+    return (int(b), (0.5 * (1.5 - d) ** 2, 0.75 - (d - 1.0) ** 2, 0.5 * (d - 0.5) ** 2),
+            (-(1.5 - d), -2.0 * (d - 1.0), d - 0.5))
+
+
+# --- P2G ---------------------------------------------------------------------------------------------------
+@_jit
+def p2g_o1(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy, grid):
+    idx = 1.0 / dx
+    idy = 1.0 / dy
+    for p in range(pos.shape[0]):
+        fx = (pos[p, 0] - gx0) * idx
+        fy = (pos[p, 1] - gy0) * idy
+        bi = int(math.floor(fx))
+        bj = int(math.floor(fy))
+        tx = fx - bi
+        ty = fy - bj
+        m = mass[p]
+        mvx = m * vel[p, 0]
+        mvy = m * vel[p, 1]
+        vol = volume[p]
+        a = area[p]
+        sxx = a * stress[p, 0]
+        syy = a * stress[p, 1]
+        sxy = a * stress[p, 2]
+        for aa in range(2):
+            wy = 1.0 - ty if aa == 0 else ty
+            dwy = -idy if aa == 0 else idy
+            j = bj + aa
+            for bb in range(2):
+                wx = 1.0 - tx if bb == 0 else tx
+                dwx = -idx if bb == 0 else idx
+                i = bi + bb
+                w = wy * wx
+                gwx = wy * dwx
+                gwy = dwy * wx
+                grid[j, i, 0] += w * m
+                grid[j, i, 1] += w * mvx
+                grid[j, i, 2] += w * mvy
+                grid[j, i, 3] -= sxx * gwx + sxy * gwy
+                grid[j, i, 4] -= sxy * gwx + syy * gwy
+                grid[j, i, 5] += w * vol
+                grid[j, i, 6] += w * a
+
+
+@_jit
+def p2g_o2(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy, grid):
+    idx = 1.0 / dx
+    idy = 1.0 / dy
+    for p in range(pos.shape[0]):
+        bi, wx, dwx = _w2((pos[p, 0] - gx0) * idx)
+        bj, wy, dwy = _w2((pos[p, 1] - gy0) * idy)
+        m = mass[p]
+        mvx = m * vel[p, 0]
+        mvy = m * vel[p, 1]
+        vol = volume[p]
+        a = area[p]
+        sxx = a * stress[p, 0]
+        syy = a * stress[p, 1]
+        sxy = a * stress[p, 2]
+        for aa in range(3):
+            j = bj + aa
+            for bb in range(3):
+                i = bi + bb
+                w = wy[aa] * wx[bb]
+                gwx = wy[aa] * dwx[bb] * idx
+                gwy = dwy[aa] * wx[bb] * idy
+                grid[j, i, 0] += w * m
+                grid[j, i, 1] += w * mvx
+                grid[j, i, 2] += w * mvy
+                grid[j, i, 3] -= sxx * gwx + sxy * gwy
+                grid[j, i, 4] -= sxy * gwx + syy * gwy
+                grid[j, i, 5] += w * vol
+                grid[j, i, 6] += w * a
+
+
+# --- nodal update ------------------------------------------------------------------------------------------
+@_jit
+def grid_update(grid, slope, hessian, nodes, j0, i0, dt, g, rho, model, mu, xi, tau_y, eta, n_hb, curvature):
+    ny, nx = grid.shape[0], grid.shape[1]
+    for j in range(ny):
+        for i in range(nx):
+            m = grid[j, i, 0]
+            if m <= 0.0:
+                for k in range(4):
+                    nodes[j, i, k] = 0.0
+                continue
+            vx0 = grid[j, i, 1] / m
+            vy0 = grid[j, i, 2] / m
+            sx = slope[j0 + j, i0 + i, 0]
+            sy = slope[j0 + j, i0 + i, 1]
+            inv = 1.0 / (1.0 + sx * sx + sy * sy)
+            kappa = 0.0
+            if curvature:
+                kappa = (vx0 * vx0 * hessian[j0 + j, i0 + i, 0] + 2 * vx0 * vy0 * hessian[j0 + j, i0 + i, 1]
+                         + vy0 * vy0 * hessian[j0 + j, i0 + i, 2])
+            gn = max(g + kappa, 0.0)
+            ax = grid[j, i, 3] / m
+            ay = grid[j, i, 4] / m
+            adz = ax * sx + ay * sy
+            ax = ax - (adz + g) * sx * inv
+            ay = ay - (adz + g) * sy * inv
+            ux = vx0 + dt * ax
+            uy = vy0 + dt * ay
+            if model != FRICTIONLESS:
+                cos_t = math.sqrt(inv)
+                ga = grid[j, i, 6]
+                hn = grid[j, i, 5] / ga * cos_t if ga > 0.0 else 0.0
+                w = ux * sx + uy * sy
+                V = math.sqrt(ux * ux + uy * uy + w * w)
+                if V > 0.0:
+                    if model == COULOMB or model == VOELLMY:
+                        a0 = mu * gn * cos_t
+                    else:
+                        a0 = tau_y / (rho * max(hn, H_DRY))
+                    if hn < H_DRY and model != COULOMB:
+                        Vn = max(V - dt * a0, 0.0)
+                    else:
+                        Vn = _resist(V, dt, a0, model, xi, eta, n_hb, rho, max(hn, H_DRY), g)
+                    ux *= Vn / V
+                    uy *= Vn / V
+            nodes[j, i, 0] = ux
+            nodes[j, i, 1] = uy
+            nodes[j, i, 2] = ux - vx0
+            nodes[j, i, 3] = uy - vy0
+
+
+# --- G2P (+ accounting) ------------------------------------------------------------------------------------
+@_inline
+def _finish(p, ux, uy, gox, goy, slx, sly, l00, l01, l10, l11, x, y, gnx, gny, vel, volume, area, height, stress,
+            dt, half_rg, k_earth, k_act, k_pass):
+    """The particle's reprojection, area, thickness and stress once its stencil sums are known."""
+    s2 = ux * ux + uy * uy
+    if s2 > 0.0:
+        ao = (ux * gox + uy * goy) ** 2
+        an = (ux * gnx + uy * gny) ** 2
+        f = math.sqrt((s2 + ao) / (s2 + an))
+        ux *= f
+        uy *= f
+    vel[p, 0] = ux
+    vel[p, 1] = uy
+    J = (1.0 + dt * l00) * (1.0 + dt * l11) - dt * dt * l01 * l10
+    a = area[p] * J
+    area[p] = a
+    h = volume[p] / a
+    height[p] = h
+    if k_act < 0.0:
+        K = k_earth
+    elif l00 + l11 > 0.0:
+        K = k_act
+    else:
+        K = k_pass
+    P = half_rg * K * h * h / (1.0 + slx * slx + sly * sly)
+    stress[p, 0] = -P
+    stress[p, 1] = -P
+    stress[p, 2] = 0.0
+    return ux, uy, h
+
+
+@_jit
+def g2p_o1(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0, dx, dy, j0, i0, dt, flip, rho, g,
+           k_earth, k_act, k_pass, account, valid_cell, flags, x0, y0, nx, ny, edge, g_wave, axis, own_lo, own_hi):
+    idx = 1.0 / dx
+    idy = 1.0 / dy
+    half_rg = 0.5 * rho * g
+    X0 = gx0 - i0 * dx
+    Y0 = gy0 - j0 * dy
+    s_m = s_ke = s_mx = s_my = 0.0
+    n_bad = n_gone = n_leave = 0
+    m_gone = 0.0
+    v_max = c_max = 0.0
+    xmin = ymin = np.inf
+    xmax = ymax = -np.inf
+    for p in range(pos.shape[0]):
+        fx = (pos[p, 0] - gx0) * idx
+        fy = (pos[p, 1] - gy0) * idy
+        bi = int(math.floor(fx))
+        bj = int(math.floor(fy))
+        tx = fx - bi
+        ty = fy - bj
+        w00 = (1.0 - tx) * (1.0 - ty)
+        w10 = tx * (1.0 - ty)
+        w01 = (1.0 - tx) * ty
+        w11 = tx * ty
+        vpx = w00 * nodes[bj, bi, 0] + w10 * nodes[bj, bi + 1, 0] + w01 * nodes[bj + 1, bi, 0] + w11 * nodes[bj + 1, bi + 1, 0]
+        vpy = w00 * nodes[bj, bi, 1] + w10 * nodes[bj, bi + 1, 1] + w01 * nodes[bj + 1, bi, 1] + w11 * nodes[bj + 1, bi + 1, 1]
+        dvx = w00 * nodes[bj, bi, 2] + w10 * nodes[bj, bi + 1, 2] + w01 * nodes[bj + 1, bi, 2] + w11 * nodes[bj + 1, bi + 1, 2]
+        dvy = w00 * nodes[bj, bi, 3] + w10 * nodes[bj, bi + 1, 3] + w01 * nodes[bj + 1, bi, 3] + w11 * nodes[bj + 1, bi + 1, 3]
+        # velocity gradient: the tent derivatives along each axis, weighted by the other axis
+        l00 = ((1.0 - ty) * (nodes[bj, bi + 1, 0] - nodes[bj, bi, 0])
+               + ty * (nodes[bj + 1, bi + 1, 0] - nodes[bj + 1, bi, 0])) * idx
+        l01 = ((1.0 - tx) * (nodes[bj + 1, bi, 0] - nodes[bj, bi, 0])
+               + tx * (nodes[bj + 1, bi + 1, 0] - nodes[bj, bi + 1, 0])) * idy
+        l10 = ((1.0 - ty) * (nodes[bj, bi + 1, 1] - nodes[bj, bi, 1])
+               + ty * (nodes[bj + 1, bi + 1, 1] - nodes[bj + 1, bi, 1])) * idx
+        l11 = ((1.0 - tx) * (nodes[bj + 1, bi, 1] - nodes[bj, bi, 1])
+               + tx * (nodes[bj + 1, bi + 1, 1] - nodes[bj, bi + 1, 1])) * idy
+        J0 = j0 + bj
+        I0 = i0 + bi
+        sx00 = slope[J0, I0, 0]
+        sx10 = slope[J0, I0 + 1, 0]
+        sx01 = slope[J0 + 1, I0, 0]
+        sx11 = slope[J0 + 1, I0 + 1, 0]
+        sy00 = slope[J0, I0, 1]
+        sy10 = slope[J0, I0 + 1, 1]
+        sy01 = slope[J0 + 1, I0, 1]
+        sy11 = slope[J0 + 1, I0 + 1, 1]
+        # with the linear basis the stencil value is the bilinear terrain gradient at the particle
+        slx = w00 * sx00 + w10 * sx10 + w01 * sx01 + w11 * sx11
+        sly = w00 * sy00 + w10 * sy10 + w01 * sy01 + w11 * sy11
+        ux = flip * (vel[p, 0] + dvx) + (1.0 - flip) * vpx
+        uy = flip * (vel[p, 1] + dvy) + (1.0 - flip) * vpy
+        x = pos[p, 0] + dt * (vpx - 0.5 * dvx)
+        y = pos[p, 1] + dt * (vpy - 0.5 * dvy)
+        pos[p, 0] = x
+        pos[p, 1] = y
+        # terrain gradient at the new position: the same cell's corners when it stayed in its cell
+        nfx = (x - gx0) * idx
+        nfy = (y - gy0) * idy
+        if math.floor(nfx) == bi and math.floor(nfy) == bj:
+            ntx = nfx - bi
+            nty = nfy - bj
+            gnx = (1.0 - nty) * ((1.0 - ntx) * sx00 + ntx * sx10) + nty * ((1.0 - ntx) * sx01 + ntx * sx11)
+            gny = (1.0 - nty) * ((1.0 - ntx) * sy00 + ntx * sy10) + nty * ((1.0 - ntx) * sy01 + ntx * sy11)
+        else:
+            gnx, gny = _grad_clamped(slope, x, y, X0, Y0, idx, idy)
+        ux, uy, h = _finish(p, ux, uy, slx, sly, slx, sly, l00, l01, l10, l11, x, y, gnx, gny, vel, volume, area,
+                            height, stress, dt, half_rg, k_earth, k_act, k_pass)
+        if account:
+            fl = _classify(x, y, ux, uy, h, valid_cell, x0, y0, dx, dy, nx, ny, edge, axis, own_lo, own_hi)
+            flags[p] = fl
+            if fl == 2:
+                n_bad += 1
+            elif fl == 1:
+                n_gone += 1
+                m_gone += mass[p]
+            else:
+                if fl == 3:
+                    n_leave += 1
+                m = mass[p]
+                s2 = ux * ux + uy * uy
+                s = math.sqrt(s2)
+                s_m += m
+                s_ke += 0.5 * m * s2
+                s_mx += m * x
+                s_my += m * y
+                v_max = max(v_max, s)
+                c_max = max(c_max, s + math.sqrt(g_wave * max(h, 0.0)))
+                xmin = min(xmin, x)
+                xmax = max(xmax, x)
+                ymin = min(ymin, y)
+                ymax = max(ymax, y)
+    return np.array([s_m, s_ke, s_mx, s_my, n_bad, v_max, c_max, xmin, xmax, ymin, ymax, n_gone, m_gone, n_leave],
+                    dtype=np.float64)
+
+
+@_jit
+def g2p_o2(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0, dx, dy, j0, i0, dt, flip, rho, g,
+           k_earth, k_act, k_pass, account, valid_cell, flags, x0, y0, nx, ny, edge, g_wave, axis, own_lo, own_hi):
+    idx = 1.0 / dx
+    idy = 1.0 / dy
+    half_rg = 0.5 * rho * g
+    X0 = gx0 - i0 * dx
+    Y0 = gy0 - j0 * dy
+    s_m = s_ke = s_mx = s_my = 0.0
+    n_bad = n_gone = n_leave = 0
+    m_gone = 0.0
+    v_max = c_max = 0.0
+    xmin = ymin = np.inf
+    xmax = ymax = -np.inf
+    for p in range(pos.shape[0]):
+        fx = (pos[p, 0] - gx0) * idx
+        fy = (pos[p, 1] - gy0) * idy
+        bi, wx, dwx = _w2(fx)
+        bj, wy, dwy = _w2(fy)
+        vpx = vpy = dvx = dvy = 0.0
+        l00 = l01 = l10 = l11 = 0.0
+        slx = sly = 0.0
+        for aa in range(3):
+            j = bj + aa
+            for bb in range(3):
+                i = bi + bb
+                w = wy[aa] * wx[bb]
+                gwx = wy[aa] * dwx[bb] * idx
+                gwy = dwy[aa] * wx[bb] * idy
+                vx = nodes[j, i, 0]
+                vy = nodes[j, i, 1]
+                vpx += w * vx
+                vpy += w * vy
+                dvx += w * nodes[j, i, 2]
+                dvy += w * nodes[j, i, 3]
+                l00 += vx * gwx
+                l01 += vx * gwy
+                l10 += vy * gwx
+                l11 += vy * gwy
+                slx += w * slope[j0 + j, i0 + i, 0]
+                sly += w * slope[j0 + j, i0 + i, 1]
+        # bilinear terrain gradient at the old position (its DTM cell lies inside the 3 x 3 stencil)
+        ci = int(math.floor(fx))
+        cj = int(math.floor(fy))
+        tx = fx - ci
+        ty = fy - cj
+        J0 = j0 + cj
+        I0 = i0 + ci
+        sx00 = slope[J0, I0, 0]
+        sx10 = slope[J0, I0 + 1, 0]
+        sx01 = slope[J0 + 1, I0, 0]
+        sx11 = slope[J0 + 1, I0 + 1, 0]
+        sy00 = slope[J0, I0, 1]
+        sy10 = slope[J0, I0 + 1, 1]
+        sy01 = slope[J0 + 1, I0, 1]
+        sy11 = slope[J0 + 1, I0 + 1, 1]
+        gox = (1.0 - ty) * ((1.0 - tx) * sx00 + tx * sx10) + ty * ((1.0 - tx) * sx01 + tx * sx11)
+        goy = (1.0 - ty) * ((1.0 - tx) * sy00 + tx * sy10) + ty * ((1.0 - tx) * sy01 + tx * sy11)
+        ux = flip * (vel[p, 0] + dvx) + (1.0 - flip) * vpx
+        uy = flip * (vel[p, 1] + dvy) + (1.0 - flip) * vpy
+        x = pos[p, 0] + dt * (vpx - 0.5 * dvx)
+        y = pos[p, 1] + dt * (vpy - 0.5 * dvy)
+        pos[p, 0] = x
+        pos[p, 1] = y
+        nfx = (x - gx0) * idx
+        nfy = (y - gy0) * idy
+        if math.floor(nfx) == ci and math.floor(nfy) == cj:
+            ntx = nfx - ci
+            nty = nfy - cj
+            gnx = (1.0 - nty) * ((1.0 - ntx) * sx00 + ntx * sx10) + nty * ((1.0 - ntx) * sx01 + ntx * sx11)
+            gny = (1.0 - nty) * ((1.0 - ntx) * sy00 + ntx * sy10) + nty * ((1.0 - ntx) * sy01 + ntx * sy11)
+        else:
+            gnx, gny = _grad_clamped(slope, x, y, X0, Y0, idx, idy)
+        ux, uy, h = _finish(p, ux, uy, gox, goy, slx, sly, l00, l01, l10, l11, x, y, gnx, gny, vel, volume, area,
+                            height, stress, dt, half_rg, k_earth, k_act, k_pass)
+        if account:
+            fl = _classify(x, y, ux, uy, h, valid_cell, x0, y0, dx, dy, nx, ny, edge, axis, own_lo, own_hi)
+            flags[p] = fl
+            if fl == 2:
+                n_bad += 1
+            elif fl == 1:
+                n_gone += 1
+                m_gone += mass[p]
+            else:
+                if fl == 3:
+                    n_leave += 1
+                m = mass[p]
+                s2 = ux * ux + uy * uy
+                s = math.sqrt(s2)
+                s_m += m
+                s_ke += 0.5 * m * s2
+                s_mx += m * x
+                s_my += m * y
+                v_max = max(v_max, s)
+                c_max = max(c_max, s + math.sqrt(g_wave * max(h, 0.0)))
+                xmin = min(xmin, x)
+                xmax = max(xmax, x)
+                ymin = min(ymin, y)
+                ymax = max(ymax, y)
+    return np.array([s_m, s_ke, s_mx, s_my, n_bad, v_max, c_max, xmin, xmax, ymin, ymax, n_gone, m_gone, n_leave],
+                    dtype=np.float64)
+
+
+# --- reductions without a G2P (first step, restart) and the outflow test ----------------------------------
+@numba.njit(cache=True, nogil=True)
+def column_stats(pos, vel, mass, height, g):
+    out = np.zeros(11)
+    out[7] = np.inf
+    out[8] = -np.inf
+    out[9] = np.inf
+    out[10] = -np.inf
+    for p in range(pos.shape[0]):
+        x = pos[p, 0]
+        y = pos[p, 1]
+        vx = vel[p, 0]
+        vy = vel[p, 1]
+        h = height[p]
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(vx) and math.isfinite(vy)
+                and math.isfinite(h)):
+            out[4] += 1.0
+            continue
+        m = mass[p]
+        s2 = vx * vx + vy * vy
+        s = math.sqrt(s2)
+        out[0] += m
+        out[1] += 0.5 * m * s2
+        out[2] += m * x
+        out[3] += m * y
+        out[5] = max(out[5], s)
+        out[6] = max(out[6], s + math.sqrt(g * max(h, 0.0)))
+        out[7] = min(out[7], x)
+        out[8] = max(out[8], x)
+        out[9] = min(out[9], y)
+        out[10] = max(out[10], y)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def outside(pos, x0, y0, dx, dy, nx, ny, edge, valid_cell, keep):
+    gone = 0
+    bad = 0
+    for p in range(pos.shape[0]):
+        fx = (pos[p, 0] - x0) / dx
+        fy = (pos[p, 1] - y0) / dy
+        ok = False
+        if not (math.isfinite(fx) and math.isfinite(fy)):
+            bad += 1
+        else:
+            ci = math.floor(fx)
+            cj = math.floor(fy)
+            if ci >= edge and ci <= nx - 2 - edge and cj >= edge and cj <= ny - 2 - edge:
+                ok = valid_cell[int(cj), int(ci)]
+        keep[p] = ok
+        if not ok:
+            gone += 1
+    return gone, bad
