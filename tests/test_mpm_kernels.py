@@ -80,8 +80,16 @@ def _p2g(f, s):
 @needs_numba
 @pytest.mark.parametrize("order", ORDERS)
 @pytest.mark.parametrize("seed", SEEDS)
-def test_p2g_matches_reference(seed, order):
-    s = State(seed, order)
+@pytest.mark.parametrize("by_cell", [False, True])
+def test_p2g_matches_reference(seed, order, by_cell):
+    """Random order (a new cell almost every particle) and sorted by cell (long runs of particles in one
+    cell, which the linear kernel accumulates in registers)."""
+    s = State(seed, order, n=4000 if by_cell else 400)
+    if by_cell:
+        key = np.floor((s.pos[:, 1] - s.gy0) / s.dy) * 1e4 + np.floor((s.pos[:, 0] - s.gx0) / s.dx)
+        o = np.argsort(key, kind="stable")
+        for name in ("pos", "vel", "mass", "volume", "area", "stress"):
+            setattr(s, name, getattr(s, name)[o])
     ref = _p2g(mpm.p2g_reference, s)
     got = _p2g(mpm.p2g, s)
     for name, a, b in zip(mpm.GRID_FIELDS, got, ref):
@@ -320,3 +328,14 @@ def test_column_stats_matches_reference():
     b = mpm.column_stats_reference(s.pos, s.vel, s.mass, s.height, 9.81)
     assert a[4] == b[4] == 1
     assert np.allclose(a, b, rtol=1e-12)
+
+
+def test_cell_order_matches_reference():
+    """The counting sort by cell is the stable argsort of the cell keys."""
+    from dampm_kratos.kernels import ordering
+    s = State(5, 1, n=3000)
+    s.pos[100:200] = s.pos[100]                        # equal keys: stability matters
+    a = ordering.cell_order(s.pos, s.gx0, s.gy0, s.dx, s.dy, 100)
+    b = ordering.cell_order_reference(s.pos, s.gx0, s.gy0, s.dx, s.dy, 100)
+    assert np.array_equal(a, b)
+    assert len(ordering.cell_order(s.pos[:0], 0.0, 0.0, 1.0, 1.0, 10)) == 0

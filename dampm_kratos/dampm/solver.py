@@ -26,6 +26,7 @@ import numpy as np
 
 from ..errors import DampmError
 from ..kernels import mpm
+from ..kernels.ordering import cell_order
 from ..parallel.decomposition import HALO, SerialDecomposition, strip_bounds
 from ..particles.particleset import ParticleSet
 from ..particles.schema import COLUMNS
@@ -37,6 +38,9 @@ _ST = {name: k for k, name in enumerate(mpm.STATS)}
 MIN_STRIP = 2 * HALO + 1
 #: steps between recuts of the strips (particles that cross a bound migrate every step)
 REBALANCE_EVERY = 10
+#: steps between sorts of each rank's particles by cell (the linear P2G adds runs of particles of one
+#: cell in registers; particles move less than a cell per step, so the order decays slowly)
+SORT_EVERY = 20
 #: columns kept away from the DTM edge so that every stencil lies on the grid [cells]
 EDGE = 1
 
@@ -224,6 +228,14 @@ class Solver:
             stay = dest == dec.rank          # (a bound cannot move between recuts: none, but be safe)
             self._migrate(out[~stay], dest[~stay])
 
+    def sort_by_cell(self):
+        """Order this rank's particles by DTM cell (row-major), stably."""
+        t = self.terrain
+        pos = self.p["position"]
+        if len(pos) < 2 or not np.isfinite(pos).all():
+            return
+        self._store.permute(cell_order(pos, t.x0, t.y0, t.dx, t.dy, t.nx))
+
     def _axis_cells(self, axis, index):
         """Global cell index along ``axis`` of the particles ``index`` (the kernels' rounding)."""
         t = self.terrain
@@ -279,6 +291,8 @@ class Solver:
                               details=where)
         act = self.active_box(ext)
         self.rebalance(act)
+        if self.step_count % SORT_EVERY == 0:
+            self.sort_by_cell()
         self.box = box = self.local_box(act)
         j0, i0, ny, nx = box
         gx0, gy0 = t.x0 + i0 * t.dx, t.y0 + j0 * t.dy

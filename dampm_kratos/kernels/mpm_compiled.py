@@ -70,17 +70,79 @@ def _w2(f):
 
 
 # --- P2G ---------------------------------------------------------------------------------------------------
+@numba.njit(cache=True, nogil=True, fastmath=FASTMATH)   # a call per cell change (numba cannot inline 31 args)
+def _flush_o1(grid, j, i, idx, idy, m00, m10, m01, m11, u00, u10, u01, u11, v00, v10, v01, v11, o00, o10, o01, o11,
+              a00, a10, a01, a11, sxx_0, sxx_1, sxy_0, sxy_1, sxy0_, sxy1_, syy_0, syy_1):
+    """Add one cell's accumulated run into its four nodes (see :func:`p2g_o1`)."""
+    grid[j, i, 0] += m00
+    grid[j, i + 1, 0] += m10
+    grid[j + 1, i, 0] += m01
+    grid[j + 1, i + 1, 0] += m11
+    grid[j, i, 1] += u00
+    grid[j, i + 1, 1] += u10
+    grid[j + 1, i, 1] += u01
+    grid[j + 1, i + 1, 1] += u11
+    grid[j, i, 2] += v00
+    grid[j, i + 1, 2] += v10
+    grid[j + 1, i, 2] += v01
+    grid[j + 1, i + 1, 2] += v11
+    # f = -Σ A σ·∇w with ∂w/∂x = ∓(1-ty | ty)/dx, ∂w/∂y = ∓(1-tx | tx)/dy at the four corners
+    grid[j, i, 3] += sxx_0 * idx + sxy_0 * idy
+    grid[j, i + 1, 3] += -sxx_0 * idx + sxy_1 * idy
+    grid[j + 1, i, 3] += sxx_1 * idx - sxy_0 * idy
+    grid[j + 1, i + 1, 3] += -sxx_1 * idx - sxy_1 * idy
+    grid[j, i, 4] += sxy0_ * idx + syy_0 * idy
+    grid[j, i + 1, 4] += -sxy0_ * idx + syy_1 * idy
+    grid[j + 1, i, 4] += sxy1_ * idx - syy_0 * idy
+    grid[j + 1, i + 1, 4] += -sxy1_ * idx - syy_1 * idy
+    grid[j, i, 5] += o00
+    grid[j, i + 1, 5] += o10
+    grid[j + 1, i, 5] += o01
+    grid[j + 1, i + 1, 5] += o11
+    grid[j, i, 6] += a00
+    grid[j, i + 1, 6] += a10
+    grid[j + 1, i, 6] += a01
+    grid[j + 1, i + 1, 6] += a11
+
+
 @_jit
 def p2g_o1(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy, grid):
+    """Linear P2G, accumulating runs of consecutive particles in one cell in registers.
+
+    The four corner sums of the 7 fields of a cell are kept in scalars while the particles stay in that
+    cell and added to the grid when the cell changes: a particle costs 28 register additions instead
+    of 28 read-modify-writes of memory when the particles are ordered by cell (the solver sorts them
+    every few steps), and the same as a plain scatter when they are not.
+    """
     idx = 1.0 / dx
     idy = 1.0 / dy
-    for p in range(pos.shape[0]):
+    n = pos.shape[0]
+    ci = -1
+    cj = -1
+    m00 = m10 = m01 = m11 = u00 = u10 = u01 = u11 = v00 = v10 = v01 = v11 = 0.0
+    o00 = o10 = o01 = o11 = a00 = a10 = a01 = a11 = 0.0
+    sxx_0 = sxx_1 = sxy_0 = sxy_1 = sxy0_ = sxy1_ = syy_0 = syy_1 = 0.0
+    for p in range(n):
         fx = (pos[p, 0] - gx0) * idx
         fy = (pos[p, 1] - gy0) * idy
         bi = int(math.floor(fx))
         bj = int(math.floor(fy))
+        if bi != ci or bj != cj:
+            if ci != -1 or cj != -1:
+                _flush_o1(grid, cj, ci, idx, idy, m00, m10, m01, m11, u00, u10, u01, u11, v00, v10, v01, v11,
+                          o00, o10, o01, o11, a00, a10, a01, a11, sxx_0, sxx_1, sxy_0, sxy_1, sxy0_, sxy1_, syy_0,
+                          syy_1)
+            m00 = m10 = m01 = m11 = u00 = u10 = u01 = u11 = v00 = v10 = v01 = v11 = 0.0
+            o00 = o10 = o01 = o11 = a00 = a10 = a01 = a11 = 0.0
+            sxx_0 = sxx_1 = sxy_0 = sxy_1 = sxy0_ = sxy1_ = syy_0 = syy_1 = 0.0
+            ci = bi
+            cj = bj
         tx = fx - bi
         ty = fy - bj
+        w00 = (1.0 - tx) * (1.0 - ty)
+        w10 = tx * (1.0 - ty)
+        w01 = (1.0 - tx) * ty
+        w11 = tx * ty
         m = mass[p]
         mvx = m * vel[p, 0]
         mvy = m * vel[p, 1]
@@ -89,24 +151,37 @@ def p2g_o1(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy, grid):
         sxx = a * stress[p, 0]
         syy = a * stress[p, 1]
         sxy = a * stress[p, 2]
-        for aa in range(2):
-            wy = 1.0 - ty if aa == 0 else ty
-            dwy = -idy if aa == 0 else idy
-            j = bj + aa
-            for bb in range(2):
-                wx = 1.0 - tx if bb == 0 else tx
-                dwx = -idx if bb == 0 else idx
-                i = bi + bb
-                w = wy * wx
-                gwx = wy * dwx
-                gwy = dwy * wx
-                grid[j, i, 0] += w * m
-                grid[j, i, 1] += w * mvx
-                grid[j, i, 2] += w * mvy
-                grid[j, i, 3] -= sxx * gwx + sxy * gwy
-                grid[j, i, 4] -= sxy * gwx + syy * gwy
-                grid[j, i, 5] += w * vol
-                grid[j, i, 6] += w * a
+        m00 += w00 * m
+        m10 += w10 * m
+        m01 += w01 * m
+        m11 += w11 * m
+        u00 += w00 * mvx
+        u10 += w10 * mvx
+        u01 += w01 * mvx
+        u11 += w11 * mvx
+        v00 += w00 * mvy
+        v10 += w10 * mvy
+        v01 += w01 * mvy
+        v11 += w11 * mvy
+        o00 += w00 * vol
+        o10 += w10 * vol
+        o01 += w01 * vol
+        o11 += w11 * vol
+        a00 += w00 * a
+        a10 += w10 * a
+        a01 += w01 * a
+        a11 += w11 * a
+        sxx_0 += sxx * (1.0 - ty)
+        sxx_1 += sxx * ty
+        sxy_0 += sxy * (1.0 - tx)
+        sxy_1 += sxy * tx
+        sxy0_ += sxy * (1.0 - ty)
+        sxy1_ += sxy * ty
+        syy_0 += syy * (1.0 - tx)
+        syy_1 += syy * tx
+    if n:
+        _flush_o1(grid, cj, ci, idx, idy, m00, m10, m01, m11, u00, u10, u01, u11, v00, v10, v01, v11,
+                  o00, o10, o01, o11, a00, a10, a01, a11, sxx_0, sxx_1, sxy_0, sxy_1, sxy0_, sxy1_, syy_0, syy_1)
 
 
 @_jit

@@ -95,6 +95,12 @@ class ParticleStore:
         self.n += k
         self._view = None
 
+    def permute(self, order):
+        """Reorder the particles: row ``k`` becomes the old row ``order[k]`` (a permutation of ``0 .. n-1``)."""
+        for a in (*self._a.values(), *self._x.values()):
+            a[: self.n] = a[: self.n][order]
+        self._view = None
+
     def _grow(self, cap):
         for d in (self._a, self._x):
             for name, a in d.items():
