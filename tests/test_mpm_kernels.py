@@ -328,14 +328,3 @@ def test_column_stats_matches_reference():
     b = mpm.column_stats_reference(s.pos, s.vel, s.mass, s.height, 9.81)
     assert a[4] == b[4] == 1
     assert np.allclose(a, b, rtol=1e-12)
-
-
-def test_cell_order_matches_reference():
-    """The counting sort by cell is the stable argsort of the cell keys."""
-    from dampm_kratos.kernels import ordering
-    s = State(5, 1, n=3000)
-    s.pos[100:200] = s.pos[100]                        # equal keys: stability matters
-    a = ordering.cell_order(s.pos, s.gx0, s.gy0, s.dx, s.dy, 100)
-    b = ordering.cell_order_reference(s.pos, s.gx0, s.gy0, s.dx, s.dy, 100)
-    assert np.array_equal(a, b)
-    assert len(ordering.cell_order(s.pos[:0], 0.0, 0.0, 1.0, 1.0, 10)) == 0

@@ -26,7 +26,6 @@ import numpy as np
 
 from ..errors import DampmError
 from ..kernels import mpm
-from ..kernels.ordering import cell_order
 from ..parallel.decomposition import HALO, SerialDecomposition, strip_bounds
 from ..particles.particleset import ParticleSet
 from ..particles.schema import COLUMNS
@@ -36,11 +35,10 @@ _ST = {name: k for k, name in enumerate(mpm.STATS)}
 
 #: smallest strip width in cells (halos reach only the next strip)
 MIN_STRIP = 2 * HALO + 1
-#: steps between recuts of the strips (particles that cross a bound migrate every step)
+#: steps between checks of the strip balance (particles that cross a bound migrate every step)
 REBALANCE_EVERY = 10
-#: steps between sorts of each rank's particles by cell (the linear P2G adds runs of particles of one
-#: cell in registers; particles move less than a cell per step, so the order decays slowly)
-SORT_EVERY = 20
+#: the strips are recut when the fullest holds more than this times the mean count
+IMBALANCE = 1.03
 #: columns kept away from the DTM edge so that every stencil lies on the grid [cells]
 EDGE = 1
 
@@ -185,17 +183,19 @@ class Solver:
     def rebalance(self, act):
         """Strip bounds along the longer axis from the global histogram of particle cells; migrate.
 
-        The strips are recut every ``REBALANCE_EVERY`` steps (or sooner when the active box squeezes a
-        strip below ``MIN_STRIP`` cells), and then every particle goes to the owner of its cell; in
-        between only the outer bounds follow the active box, and only the particles that the last G2P
-        flagged as having crossed a bound migrate (when there are any on some rank).
+        Every ``REBALANCE_EVERY`` steps (or sooner when the active box squeezes a strip below
+        ``MIN_STRIP`` cells) the balance is checked, and the strips are recut when the fullest holds
+        more than ``IMBALANCE`` times the mean; then every particle goes to the owner of its cell. Else
+        only the outer bounds follow the active box, and only the particles that the last G2P flagged as
+        having crossed a bound migrate (when there are any on some rank).
         """
         dec = self.dec
         j0, j1, i0, i1 = act
         if dec.size == 1:
             dec.set_bounds(0, np.array([i0, i1]))
             return
-        due = self._bounds_step is None or self.step_count - self._bounds_step >= REBALANCE_EVERY
+        first = self._bounds_step is None
+        due = first or self.step_count - self._bounds_step >= REBALANCE_EVERY
         axis = (0 if (i1 - i0) >= (j1 - j0) else 1) if due else dec.axis
         lo, hi = (i0, i1) if axis == 0 else (j0, j1)
         n_ax = self.terrain.nx if axis == 0 else self.terrain.ny
@@ -213,28 +213,39 @@ class Solver:
                 dec.set_bounds(axis, b)
             else:
                 due = True
+        recut = False
         if due:
             c = self._axis_cells(axis, slice(None))
             hist = np.bincount(np.clip(c - lo, 0, hi - lo - 1), minlength=hi - lo).astype(np.int64)
             hist = dec.allreduce(hist, "sum")
-            dec.set_bounds(axis, strip_bounds(hist, lo, hi, dec.size, MIN_STRIP))
+            new = strip_bounds(hist, lo, hi, dec.size, MIN_STRIP)
             self._bounds_step = self.step_count
-            owner = dec.owner_of(c)
-            out = np.flatnonzero(owner != dec.rank)
-            self._migrate(out, owner[out])
-        elif self._leaving:
+            # keep the current cuts while they are balanced within IMBALANCE (a recut moves particles)
+            cur = dec.bounds.copy()
+            cur[0], cur[-1] = lo, hi
+            keep = (not first and axis == dec.axis and np.all(np.diff(cur) >= MIN_STRIP)
+                    and self._imbalance(hist, cur - lo) <= IMBALANCE)
+            if keep:
+                dec.set_bounds(axis, cur)
+            else:
+                dec.set_bounds(axis, new)
+                owner = dec.owner_of(c)
+                out = np.flatnonzero(owner != dec.rank)
+                self._migrate(out, owner[out])
+                recut = True
+        if not recut and self._leaving:
             out = np.flatnonzero(self._store.extra("flags") == mpm.FLAG_LEAVING)
             dest = dec.owner_of(self._axis_cells(axis, out))
             stay = dest == dec.rank          # (a bound cannot move between recuts: none, but be safe)
             self._migrate(out[~stay], dest[~stay])
 
-    def sort_by_cell(self):
-        """Order this rank's particles by DTM cell (row-major), stably."""
-        t = self.terrain
-        pos = self.p["position"]
-        if len(pos) < 2 or not np.isfinite(pos).all():
-            return
-        self._store.permute(cell_order(pos, t.x0, t.y0, t.dx, t.dy, t.nx))
+    @staticmethod
+    def _imbalance(hist, cuts):
+        """Largest strip count over the mean for the cuts ``cuts`` (offsets into ``hist``)."""
+        c = np.concatenate([[0], np.cumsum(hist)])
+        counts = c[np.clip(cuts[1:], 0, len(hist))] - c[np.clip(cuts[:-1], 0, len(hist))]
+        mean = counts.sum() / len(counts)
+        return float(counts.max() / mean) if mean > 0 else 1.0
 
     def _axis_cells(self, axis, index):
         """Global cell index along ``axis`` of the particles ``index`` (the kernels' rounding)."""
@@ -291,8 +302,6 @@ class Solver:
                               details=where)
         act = self.active_box(ext)
         self.rebalance(act)
-        if self.step_count % SORT_EVERY == 0:
-            self.sort_by_cell()
         self.box = box = self.local_box(act)
         j0, i0, ny, nx = box
         gx0, gy0 = t.x0 + i0 * t.dx, t.y0 + j0 * t.dy

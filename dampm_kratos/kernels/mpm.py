@@ -351,12 +351,16 @@ else:  # pragma: no cover
 
 
 def p2g(pos, vel, mass, volume, area, stress, grid, *, gx0, gy0, dx, dy, order):
-    """Compiled :func:`p2g_reference`."""
+    """Compiled :func:`p2g_reference`.
+
+    Returns the number of runs of consecutive particles in one cell (linear basis; the solver reorders
+    the particles when runs get short), or None.
+    """
     if _c is None:
         return p2g_reference(pos, vel, mass, volume, area, stress, grid, gx0=gx0, gy0=gy0, dx=dx, dy=dy,
                              order=order)
     f = _c.p2g_o1 if order == 1 else _c.p2g_o2
-    f(pos, vel, mass, volume, area, stress, float(gx0), float(gy0), float(dx), float(dy), grid)
+    return f(pos, vel, mass, volume, area, stress, float(gx0), float(gy0), float(dx), float(dy), grid)
 
 
 def grid_update(grid, slope, hessian, nodes, *, j0, i0, dt, g, dx, dy, rho, model, mu, xi, tau_y, eta, n_hb,

@@ -122,6 +122,7 @@ def p2g_o1(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy, grid):
     m00 = m10 = m01 = m11 = u00 = u10 = u01 = u11 = v00 = v10 = v01 = v11 = 0.0
     o00 = o10 = o01 = o11 = a00 = a10 = a01 = a11 = 0.0
     sxx_0 = sxx_1 = sxy_0 = sxy_1 = sxy0_ = sxy1_ = syy_0 = syy_1 = 0.0
+    runs = 0
     for p in range(n):
         fx = (pos[p, 0] - gx0) * idx
         fy = (pos[p, 1] - gy0) * idy
@@ -137,6 +138,7 @@ def p2g_o1(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy, grid):
             sxx_0 = sxx_1 = sxy_0 = sxy_1 = sxy0_ = sxy1_ = syy_0 = syy_1 = 0.0
             ci = bi
             cj = bj
+            runs += 1
         tx = fx - bi
         ty = fy - bj
         w00 = (1.0 - tx) * (1.0 - ty)
@@ -182,6 +184,7 @@ def p2g_o1(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy, grid):
     if n:
         _flush_o1(grid, cj, ci, idx, idy, m00, m10, m01, m11, u00, u10, u01, u11, v00, v10, v01, v11,
                   o00, o10, o01, o11, a00, a10, a01, a11, sxx_0, sxx_1, sxy_0, sxy_1, sxy0_, sxy1_, syy_0, syy_1)
+    return runs
 
 
 @_jit
@@ -309,7 +312,7 @@ def g2p_o1(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0,
     s_m = s_ke = s_mx = s_my = 0.0
     n_bad = n_gone = n_leave = 0
     m_gone = 0.0
-    v_max = c_max = 0.0
+    v2_max = c_max = 0.0
     xmin = ymin = np.inf
     xmax = ymax = -np.inf
     for p in range(pos.shape[0]):
@@ -380,18 +383,17 @@ def g2p_o1(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0,
                     n_leave += 1
                 m = mass[p]
                 s2 = ux * ux + uy * uy
-                s = math.sqrt(s2)
                 s_m += m
                 s_ke += 0.5 * m * s2
                 s_mx += m * x
                 s_my += m * y
-                v_max = max(v_max, s)
-                c_max = max(c_max, s + math.sqrt(g_wave * max(h, 0.0)))
+                v2_max = max(v2_max, s2)
+                c_max = max(c_max, math.sqrt(s2) + math.sqrt(g_wave * max(h, 0.0)))
                 xmin = min(xmin, x)
                 xmax = max(xmax, x)
                 ymin = min(ymin, y)
                 ymax = max(ymax, y)
-    return np.array([s_m, s_ke, s_mx, s_my, n_bad, v_max, c_max, xmin, xmax, ymin, ymax, n_gone, m_gone, n_leave],
+    return np.array([s_m, s_ke, s_mx, s_my, n_bad, math.sqrt(v2_max), c_max, xmin, xmax, ymin, ymax, n_gone, m_gone, n_leave],
                     dtype=np.float64)
 
 
@@ -406,7 +408,7 @@ def g2p_o2(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0,
     s_m = s_ke = s_mx = s_my = 0.0
     n_bad = n_gone = n_leave = 0
     m_gone = 0.0
-    v_max = c_max = 0.0
+    v2_max = c_max = 0.0
     xmin = ymin = np.inf
     xmax = ymax = -np.inf
     for p in range(pos.shape[0]):
@@ -483,18 +485,17 @@ def g2p_o2(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0,
                     n_leave += 1
                 m = mass[p]
                 s2 = ux * ux + uy * uy
-                s = math.sqrt(s2)
                 s_m += m
                 s_ke += 0.5 * m * s2
                 s_mx += m * x
                 s_my += m * y
-                v_max = max(v_max, s)
-                c_max = max(c_max, s + math.sqrt(g_wave * max(h, 0.0)))
+                v2_max = max(v2_max, s2)
+                c_max = max(c_max, math.sqrt(s2) + math.sqrt(g_wave * max(h, 0.0)))
                 xmin = min(xmin, x)
                 xmax = max(xmax, x)
                 ymin = min(ymin, y)
                 ymax = max(ymax, y)
-    return np.array([s_m, s_ke, s_mx, s_my, n_bad, v_max, c_max, xmin, xmax, ymin, ymax, n_gone, m_gone, n_leave],
+    return np.array([s_m, s_ke, s_mx, s_my, n_bad, math.sqrt(v2_max), c_max, xmin, xmax, ymin, ymax, n_gone, m_gone, n_leave],
                     dtype=np.float64)
 
 

@@ -24,8 +24,8 @@ class ParticleStore:
     particles : ParticleSet
         Initial particles (copied into the store).
     extra : dict of str to dtype, optional
-        Per-particle work arrays outside the schema (the solver's G2P flags) that follow every removal,
-        arrival and reordering; arrivals get zeros.
+        Per-particle work arrays outside the schema (the solver's G2P flags) that follow every removal
+        and arrival; arrivals get zeros.
     """
 
     def __init__(self, particles: ParticleSet, extra: dict | None = None):
@@ -93,12 +93,6 @@ class ParticleStore:
         for a in self._x.values():
             a[self.n: self.n + k] = 0
         self.n += k
-        self._view = None
-
-    def permute(self, order):
-        """Reorder the particles: row ``k`` becomes the old row ``order[k]`` (a permutation of ``0 .. n-1``)."""
-        for a in (*self._a.values(), *self._x.values()):
-            a[: self.n] = a[: self.n][order]
         self._view = None
 
     def _grow(self, cap):
