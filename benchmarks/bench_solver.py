@@ -9,8 +9,9 @@ Configurations (each in a fresh process, ``NUMBA_NUM_THREADS=1``):
   the flow — the cost per step must not follow the DTM size.
 
 A run starts from the release (Algorithm 1), takes ``--warm`` untimed steps (JIT cache, first touch,
-the flow gets going), then times ``Solver.advance`` for ``--seconds`` of wall time. Memory per particle
-is (peak RSS − RSS before the particles) / N.
+the flow gets going), then times ``--steps`` calls of ``Solver.advance`` (the same steps on 1 and 2
+ranks, so the speed-up compares the same states). Memory per particle is (peak RSS − RSS before the
+particles) / N.
 
 Needs ``../shared/data/avaAlr``. Usage::
 
@@ -37,7 +38,7 @@ CASE = ROOT / "cases" / "alr_runout" / "case.toml"
 DATA = ROOT.parent / "shared" / "data" / "avaAlr" / "avaAlr.tif"
 
 
-def worker(n, shape, seconds, warm, bbox):
+def worker(n, shape, steps, warm, bbox):
     from dampm_kratos.config.run import RunCase
     from dampm_kratos.dampm.rheology import Physics
     from dampm_kratos.dampm.run import _initial_particles
@@ -54,15 +55,14 @@ def worker(n, shape, seconds, warm, bbox):
     for _ in range(warm):
         sol.advance()
     dec.barrier()
+    n0 = dec.allreduce(len(sol.p), "sum")
     t0 = time.perf_counter()
-    steps = 0
-    while True:
+    for _ in range(steps):
         sol.advance()
-        steps += 1
-        el = dec.allreduce(time.perf_counter() - t0, "max")
-        if el >= seconds:
-            break
+    el = dec.allreduce(time.perf_counter() - t0, "max")
     n_now = dec.allreduce(len(sol.p), "sum")
+    if n_now != n0:   # the same state on any number of ranks: nothing may leave during the timed steps
+        raise SystemExit(f"bench_solver: {n0 - n_now} particles left the DTM during the timed steps; time fewer")
     rss = dec.allreduce(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0, "sum")
     if dec.rank == 0:
         print(json.dumps({"n": n_now, "shape": shape, "ranks": dec.size, "steps": steps, "seconds": el,
@@ -73,7 +73,8 @@ def worker(n, shape, seconds, warm, bbox):
 
 def run(cfg, args):
     env = dict(os.environ, NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
-    cmd = [sys.executable, __file__, "--worker", str(cfg["n"]), cfg["shape"], str(args.seconds), str(args.warm),
+    steps = args.steps if args.steps else max(60, int(8e7 / cfg["n"]))    # ~5 s at 2e7 particle-steps/s
+    cmd = [sys.executable, __file__, "--worker", str(cfg["n"]), cfg["shape"], str(steps), str(args.warm),
            cfg.get("bbox", "")]
     if cfg.get("ranks", 1) > 1:
         cmd = [str(Path(sys.executable).parent / "mpiexec"), "-n", str(cfg["ranks"])] + cmd
@@ -87,18 +88,19 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--worker", nargs=5, help=argparse.SUPPRESS)
     ap.add_argument("--quick", action="store_true", help="10^5 particles only, short runs")
-    ap.add_argument("--seconds", type=float, default=8.0, help="timed wall seconds per configuration")
+    ap.add_argument("--steps", type=int, default=0,
+                    help="timed steps per configuration (default 8e7 / N: 800 at 10^5, 80 at 10^6)")
     ap.add_argument("--warm", type=int, default=30, help="untimed steps first")
     a = ap.parse_args()
     if a.worker:
-        n, shape, sec, warm, bbox = a.worker
-        worker(int(float(n)), shape, float(sec), int(warm), bbox or None)
+        n, shape, steps, warm, bbox = a.worker
+        worker(int(float(n)), shape, int(steps), int(warm), bbox or None)
         return
     if not DATA.exists():
         print(f"bench_solver: needs {DATA} (../shared/data); skipped", file=sys.stderr)
         return
     if a.quick:
-        a.seconds = 3.0
+        a.steps = a.steps or 300
     sizes = [100_000] if a.quick else [100_000, 1_000_000]
     results = []
     for n in sizes:
@@ -136,7 +138,8 @@ def _results_md(out):
     lines = ["## DAMPM solver", "",
              "Particle-steps per second on the avaAlr terrain (5 m DTM, 417 x 915 nodes), release polygon, Voellmy "
              "(mu 0.155, xi 4000 m/s2), curvature term on, CFL 0.4; each configuration a fresh process, "
-             f"{out['runs'][0]['seconds']:.0f} s timed after 30 untimed steps, one thread per rank. "
+             "30 untimed steps, then the same number of timed steps on 1 and 2 ranks (800 at 10^5, 80 at 10^6 "
+             "particles; the same states, no outflow yet), one thread per rank. "
              f"Machine: {out['machine']['cpu']}, 2 cores; {out['machine']['date']}. "
              "Reproduce: `.venv/bin/python benchmarks/bench_solver.py`.", "",
              "| N | shape | ranks | particle-steps/s | ms/step | speed-up | bytes/particle (peak RSS) |",

@@ -269,7 +269,7 @@ def test_g2p_uniform_field_is_exact(order):
 
 # --- G2P with the step's accounting ------------------------------------------------------------------------
 
-def _accounted(f_g2p, f_acc, s, nodes, flags, valid, own, axis, **kw):
+def _accounted(f_g2p, f_acc, s, nodes, flags, hist, valid, own, axis, **kw):
     pos, vel, area = s.pos.copy(), s.vel.copy(), s.area.copy()
     height, stress = np.empty(len(pos)), np.empty((len(pos), 3))
     X0, Y0 = s.gx0 - s.i0 * s.dx, s.gy0 - s.j0 * s.dy
@@ -278,10 +278,10 @@ def _accounted(f_g2p, f_acc, s, nodes, flags, valid, own, axis, **kw):
     acc = dict(x0=X0, y0=Y0, nx=s.NX, ny=s.NY, edge=1, g_wave=9.81, axis=axis, own_lo=own[0], own_hi=own[1])
     if f_acc is None:
         st = f_g2p(pos, vel, s.mass, s.volume, area, height, stress, s.slope, np.stack(nodes, -1), valid, flags,
-                   **common, **acc)
+                   hist, **common, **acc)
     else:
         f_g2p(pos, vel, s.volume, area, height, stress, s.slope, np.stack(nodes, -1), **common)
-        st = f_acc(pos, vel, s.mass, height, valid, flags, dx=s.dx, dy=s.dy, **acc)
+        st = f_acc(pos, vel, s.mass, height, valid, flags, hist, dx=s.dx, dy=s.dy, **acc)
     return st, pos, vel
 
 
@@ -305,9 +305,13 @@ def test_g2p_accounted_matches_reference(seed, order, axis):
     own = (lo + n_box // 3, lo + (2 * n_box) // 3)     # this rank's strip: a middle third of the box
     kw = dict(dt=0.05, flip=0.8, k_act=-1.0, k_pass=-1.0)
     fr, fg = np.empty(len(s.pos), np.uint8), np.empty(len(s.pos), np.uint8)
-    ref, rpos, rvel = _accounted(mpm.g2p_reference, mpm.accounting_reference, s, nodes, fr, valid, own, axis, **kw)
-    got, gpos, gvel = _accounted(mpm.g2p_accounted, None, s, nodes, fg, valid, own, axis, **kw)
+    n_hist = (s.NX if axis == 0 else s.NY) - 8          # the last bin also takes the cells beyond it
+    hr, hg = np.ones(n_hist, np.int64), np.ones(n_hist, np.int64)
+    ref, rpos, rvel = _accounted(mpm.g2p_reference, mpm.accounting_reference, s, nodes, fr, hr, valid, own, axis,
+                                 **kw)
+    got, gpos, gvel = _accounted(mpm.g2p_accounted, None, s, nodes, fg, hg, valid, own, axis, **kw)
     assert np.array_equal(fr, fg)
+    assert np.array_equal(hr, hg) and hr.sum() == n_hist + np.count_nonzero((fr == 0) | (fr == 3))
     for flag in (mpm.FLAG_KEEP, mpm.FLAG_GONE, mpm.FLAG_NONFINITE, mpm.FLAG_LEAVING):
         assert np.any(fr == flag), flag                # every case occurs
     fin = fr != mpm.FLAG_NONFINITE

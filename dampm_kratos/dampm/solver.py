@@ -35,7 +35,7 @@ _ST = {name: k for k, name in enumerate(mpm.STATS)}
 
 #: smallest strip width in cells (halos reach only the next strip)
 MIN_STRIP = 2 * HALO + 1
-#: steps between checks of the strip balance (particles that cross a bound migrate every step)
+#: steps between choices of the strip axis (the balance is checked every step)
 REBALANCE_EVERY = 10
 #: the strips are recut when the fullest holds more than this times the mean count
 IMBALANCE = 1.03
@@ -127,7 +127,9 @@ class Solver:
         self.arrival_threshold = arrival_threshold
         self.dt = 0.0
         self.box = None
-        self._bounds_step = None
+        self._axis_step = None
+        self._hist, self._hist_axis = None, None   # global particles per cell along the strip axis
+        self.recuts = 0
         # gravity-wave speed sqrt(K g h): the CFL condition uses the largest earth-pressure coefficient
         self._g_wave = physics.g * max(1.0, physics.k_earth, physics.k_pass)
         if initial_stress:
@@ -144,6 +146,7 @@ class Solver:
         self._store = ParticleStore(particles, extra={"flags": np.uint8})
         self._ext = None        # global CFL speed, extent and count, from the last step's reductions
         self._leaving = 0       # particles flagged as having left their strip, over all ranks
+        self._hist, self._hist_axis = None, None
 
     def _initial_stress(self):
         """σ = −P I from the current thickness and slope (the generator's flat-ground value is replaced)."""
@@ -181,22 +184,27 @@ class Solver:
         return max(j0, 0), min(j1, t.ny), max(i0, 0), min(i1, t.nx)
 
     def rebalance(self, act):
-        """Strip bounds along the longer axis from the global histogram of particle cells; migrate.
+        """Strip bounds along the longer axis, balanced by particle count; migrate.
 
-        Every ``REBALANCE_EVERY`` steps (or sooner when the active box squeezes a strip below
-        ``MIN_STRIP`` cells) the balance is checked, and the strips are recut when the fullest holds
-        more than ``IMBALANCE`` times the mean; then every particle goes to the owner of its cell. Else
-        only the outer bounds follow the active box, and only the particles that the last G2P flagged as
-        having crossed a bound migrate (when there are any on some rank).
+        The global histogram of particles per cell along the strip axis comes with the previous step's
+        reductions (G2P counts it). Every step, the strips are recut when the fullest holds more than
+        ``IMBALANCE`` times the mean (and the best cut differs); then every particle goes to the owner
+        of its cell. Else only the outer bounds follow the active box, and only the particles that the
+        last G2P flagged as having crossed a bound migrate (when there are any on some rank). The axis
+        is reconsidered every ``REBALANCE_EVERY`` steps. Every decision uses global values only, so all
+        ranks take the same branch (the exchanges are collective).
         """
         dec = self.dec
         j0, j1, i0, i1 = act
         if dec.size == 1:
             dec.set_bounds(0, np.array([i0, i1]))
             return
-        first = self._bounds_step is None
-        due = first or self.step_count - self._bounds_step >= REBALANCE_EVERY
-        axis = (0 if (i1 - i0) >= (j1 - j0) else 1) if due else dec.axis
+        first = self._axis_step is None
+        if first or self.step_count - self._axis_step >= REBALANCE_EVERY:
+            axis = 0 if (i1 - i0) >= (j1 - j0) else 1
+            self._axis_step = self.step_count
+        else:
+            axis = dec.axis
         lo, hi = (i0, i1) if axis == 0 else (j0, j1)
         n_ax = self.terrain.nx if axis == 0 else self.terrain.ny
         need = dec.size * MIN_STRIP
@@ -206,38 +214,33 @@ class Solver:
                                   f"(each strip needs {MIN_STRIP} nodes)")
             hi = min(n_ax, lo + need)
             lo = hi - need
-        if not due:
-            b = dec.bounds.copy()
-            b[0], b[-1] = lo, hi
-            if np.all(np.diff(b) >= MIN_STRIP):
-                dec.set_bounds(axis, b)
-            else:
-                due = True
-        recut = False
-        if due:
-            c = self._axis_cells(axis, slice(None))
-            hist = np.bincount(np.clip(c - lo, 0, hi - lo - 1), minlength=hi - lo).astype(np.int64)
-            hist = dec.allreduce(hist, "sum")
-            new = strip_bounds(hist, lo, hi, dec.size, MIN_STRIP)
-            self._bounds_step = self.step_count
-            # keep the current cuts while they are balanced within IMBALANCE (a recut moves particles)
-            cur = dec.bounds.copy()
-            cur[0], cur[-1] = lo, hi
-            keep = (not first and axis == dec.axis and np.all(np.diff(cur) >= MIN_STRIP)
-                    and self._imbalance(hist, cur - lo) <= IMBALANCE)
-            if keep:
-                dec.set_bounds(axis, cur)
-            else:
-                dec.set_bounds(axis, new)
-                owner = dec.owner_of(c)
-                out = np.flatnonzero(owner != dec.rank)
-                self._migrate(out, owner[out])
-                recut = True
-        if not recut and self._leaving:
-            out = np.flatnonzero(self._store.extra("flags") == mpm.FLAG_LEAVING)
-            dest = dec.owner_of(self._axis_cells(axis, out))
-            stay = dest == dec.rank          # (a bound cannot move between recuts: none, but be safe)
-            self._migrate(out[~stay], dest[~stay])
+        cells = None
+        hist = self._hist if self._hist_axis == axis else None
+        if hist is None:
+            cells = self._axis_cells(axis, slice(None))
+            hist = dec.allreduce(np.bincount(np.clip(cells, 0, n_ax - 1), minlength=n_ax).astype(np.int64), "sum")
+        h = hist[lo:hi]
+        cur = dec.bounds.copy()
+        cur[0], cur[-1] = lo, hi
+        valid = not first and axis == dec.axis and bool(np.all(np.diff(cur) >= MIN_STRIP))
+        if valid and self._imbalance(h, cur - lo) > IMBALANCE:
+            new = strip_bounds(h, lo, hi, dec.size, MIN_STRIP)
+            valid = np.array_equal(new, cur)
+        if valid:
+            dec.set_bounds(axis, cur)
+            if self._leaving:
+                out = np.flatnonzero(self._store.extra("flags") == mpm.FLAG_LEAVING)
+                dest = dec.owner_of(self._axis_cells(axis, out))
+                stay = dest == dec.rank          # (the bounds did not move: none, but be safe)
+                self._migrate(out[~stay], dest[~stay])
+            return
+        dec.set_bounds(axis, strip_bounds(h, lo, hi, dec.size, MIN_STRIP))
+        self.recuts += 1
+        if cells is None:
+            cells = self._axis_cells(axis, slice(None))
+        owner = dec.owner_of(cells)
+        out = np.flatnonzero(owner != dec.rank)
+        self._migrate(out, owner[out])
 
     @staticmethod
     def _imbalance(hist, cuts):
@@ -318,8 +321,9 @@ class Solver:
         self.dec.ghost_fill(nodes, box)
         own_lo, own_hi = self.dec.own_limits()
         flags = self._store.extra("flags")
+        hist = np.zeros((t.nx if self.dec.axis == 0 else t.ny) if self.dec.size > 1 else 1, dtype=np.int64)
         st = mpm.g2p_accounted(pos, vel, p["mass"], p["volume"], p["area"], p["height"], p["stress"], tf.slope,
-                               nodes, tf.valid_cell, flags, gx0=gx0, gy0=gy0, dx=t.dx, dy=t.dy, j0=j0, i0=i0,
+                               nodes, tf.valid_cell, flags, hist, gx0=gx0, gy0=gy0, dx=t.dx, dy=t.dy, j0=j0, i0=i0,
                                order=ph.order, dt=dt, flip=ph.flip, rho=ph.rho, g=ph.g, k_earth=ph.k_earth,
                                k_act=ph.k_act, k_pass=ph.k_pass, x0=t.x0, y0=t.y0, nx=t.nx, ny=t.ny, edge=EDGE,
                                g_wave=self._g_wave, axis=self.dec.axis, own_lo=own_lo, own_hi=own_hi)
@@ -329,7 +333,7 @@ class Solver:
         self._peaks(grid, nodes, box)
         if st[_ST["gone"]] and not st[_ST["nonfinite"]]:
             self._store.remove(np.flatnonzero(flags == mpm.FLAG_GONE))
-        return self._row(st)
+        return self._row(st, hist)
 
     def _peaks(self, grid, nodes, box):
         j0, i0, ny, nx = box
@@ -348,12 +352,14 @@ class Solver:
         new = (h >= self.arrival_threshold) & ~np.isfinite(arr)
         arr[new] = self.time
 
-    def _row(self, st):
+    def _row(self, st, hist):
         """Reduce this step's accounting over the ranks (one sum, one max); the time-series row."""
         bad = st[_ST["nonfinite"]]
-        sums = self.dec.allreduce(np.array([st[_ST["mass"]], st[_ST["kinetic_energy"]],
-                                            0.0 if bad else st[_ST["gone_mass"]], bad, st[_ST["mx"]], st[_ST["my"]],
-                                            st[_ST["leaving"]], float(len(self.p))]), "sum")
+        loc = [st[_ST["mass"]], st[_ST["kinetic_energy"]], 0.0 if bad else st[_ST["gone_mass"]], bad, st[_ST["mx"]],
+               st[_ST["my"]], st[_ST["leaving"]], float(len(self.p))]
+        sums = self.dec.allreduce(np.concatenate([loc, hist]) if self.dec.size > 1 else np.array(loc), "sum")
+        if self.dec.size > 1:   # counts are exact in float64
+            self._hist, self._hist_axis = sums[len(loc):].astype(np.int64), self.dec.axis
         mx = self.dec.allreduce(np.array([st[_ST["max_wave_speed"]], -st[_ST["xmin"]], st[_ST["xmax"]],
                                           -st[_ST["ymin"]], st[_ST["ymax"]], st[_ST["max_speed"]]]), "max")
         if sums[3] > 0:

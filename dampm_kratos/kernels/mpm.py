@@ -304,7 +304,7 @@ def outside_reference(pos, x0, y0, dx, dy, nx, ny, edge, valid_cell, keep):
     return int((~k).sum()), int((~fin).sum())
 
 
-def accounting_reference(pos, vel, mass, height, valid_cell, flags, *, x0, y0, dx, dy, nx, ny, edge, g_wave,
+def accounting_reference(pos, vel, mass, height, valid_cell, flags, hist, *, x0, y0, dx, dy, nx, ny, edge, g_wave,
                          axis, own_lo, own_hi):
     """Flag each particle and reduce the kept ones (the end of a step; :data:`STATS`).
 
@@ -319,6 +319,9 @@ def accounting_reference(pos, vel, mass, height, valid_cell, flags, *, x0, y0, d
         (off the usable DTM, cells ``edge .. n-2-edge``, or on a nodata cell: outflow),
         :data:`FLAG_LEAVING` (kept, but its cell along the strip ``axis`` lies outside
         ``[own_lo, own_hi)``), else :data:`FLAG_KEEP`.
+    hist : ndarray of int64, shape (m,)
+        Output (added to): kept particles per global cell index along ``axis`` (the last bin also
+        counts the cells beyond it); the solver balances its strips with it.
     x0, y0, dx, dy, nx, ny : DTM origin, spacing and node counts.
     edge : int
     g_wave : float
@@ -336,6 +339,7 @@ def accounting_reference(pos, vel, mass, height, valid_cell, flags, *, x0, y0, d
     with np.errstate(invalid="ignore"):
         c = np.floor((pos[:, axis] - (x0, y0)[axis]) / (dx, dy)[axis])
     leaving = keep & ((c < own_lo) | (c >= own_hi))
+    hist += np.bincount(np.minimum(c[keep].astype(np.int64), len(hist) - 1), minlength=len(hist))
     flags[:] = np.where(~fin, FLAG_NONFINITE, np.where(~keep, FLAG_GONE, np.where(leaving, FLAG_LEAVING, FLAG_KEEP)))
     st = column_stats_reference(pos[keep], vel[keep], mass[keep], height[keep], g_wave)
     st[4] = float((~fin).sum())
@@ -376,6 +380,7 @@ def grid_update(grid, slope, hessian, nodes, *, j0, i0, dt, g, dx, dy, rho, mode
 
 _NO_CELLS = np.zeros((1, 1), dtype=np.bool_)
 _NO_FLAGS = np.zeros(0, dtype=np.uint8)
+_NO_HIST = np.zeros(1, dtype=np.int64)
 
 
 def g2p(pos, vel, volume, area, height, stress, slope, nodes, *, gx0, gy0, dx, dy, j0, i0, order, dt, flip, rho,
@@ -388,26 +393,26 @@ def g2p(pos, vel, volume, area, height, stress, slope, nodes, *, gx0, gy0, dx, d
     f = _c.g2p_o1 if order == 1 else _c.g2p_o2
     f(pos, vel, volume, volume, area, height, stress, slope, nodes, float(gx0), float(gy0), float(dx),
       float(dy), int(j0), int(i0), float(dt), float(flip), float(rho), float(g), float(k_earth), float(k_act),
-      float(k_pass), False, _NO_CELLS, _NO_FLAGS, 0.0, 0.0, 0, 0, 0, 0.0, 0, 0, 0)
+      float(k_pass), False, _NO_CELLS, _NO_FLAGS, _NO_HIST, 0.0, 0.0, 0, 0, 0, 0.0, 0, 0, 0)
 
 
-def g2p_accounted(pos, vel, mass, volume, area, height, stress, slope, nodes, valid_cell, flags, *, gx0, gy0,
+def g2p_accounted(pos, vel, mass, volume, area, height, stress, slope, nodes, valid_cell, flags, hist, *, gx0, gy0,
                   dx, dy, j0, i0, order, dt, flip, rho, g, k_earth, k_act=-1.0, k_pass=-1.0, x0, y0, nx, ny,
                   edge, g_wave, axis=0, own_lo=-(2 ** 62), own_hi=2 ** 62):
     """:func:`g2p` followed by :func:`accounting_reference`, in one pass over the particles.
 
-    Returns the accounting array (:data:`STATS`, shape (14,)) and writes ``flags``.
+    Returns the accounting array (:data:`STATS`, shape (14,)), writes ``flags`` and adds into ``hist``.
     """
     if _c is None:
         g2p_reference(pos, vel, volume, area, height, stress, slope, nodes, gx0=gx0, gy0=gy0, dx=dx, dy=dy, j0=j0,
                       i0=i0, order=order, dt=dt, flip=flip, rho=rho, g=g, k_earth=k_earth, k_act=k_act,
                       k_pass=k_pass)
-        return accounting_reference(pos, vel, mass, height, valid_cell, flags, x0=x0, y0=y0, dx=dx, dy=dy, nx=nx,
+        return accounting_reference(pos, vel, mass, height, valid_cell, flags, hist, x0=x0, y0=y0, dx=dx, dy=dy, nx=nx,
                                     ny=ny, edge=edge, g_wave=g_wave, axis=axis, own_lo=own_lo, own_hi=own_hi)
     f = _c.g2p_o1 if order == 1 else _c.g2p_o2
     return f(pos, vel, mass, volume, area, height, stress, slope, nodes, float(gx0), float(gy0), float(dx),
              float(dy), int(j0), int(i0), float(dt), float(flip), float(rho), float(g), float(k_earth),
-             float(k_act), float(k_pass), True, valid_cell, flags, float(x0), float(y0), int(nx), int(ny),
+             float(k_act), float(k_pass), True, valid_cell, flags, hist, float(x0), float(y0), int(nx), int(ny),
              int(edge), float(g_wave), int(axis), int(max(own_lo, -(2 ** 62))), int(min(own_hi, 2 ** 62)))
 
 

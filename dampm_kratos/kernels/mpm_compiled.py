@@ -5,7 +5,8 @@ Each kernel has two specialisations, linear (``_o1``, 2 x 2 stencil) and quadrat
 so that the stencil loops unroll and the weights stay in registers. The grid is one interleaved block
 (:data:`~dampm_kratos.kernels.mpm.GRID_FIELDS` on the last axis: one cache line per node) and the
 terrain gradient another (``slope[..., 0:2]``). G2P optionally ends with the step's accounting (outflow
-test, strip test, reductions) on the values it just wrote, so a step reads the particles twice, not
+test, strip test, reductions, the histogram of particles per cell along the strip axis) on the values
+it just wrote, so a step reads the particles twice, not
 four times. Call them through :mod:`~dampm_kratos.kernels.mpm`, whose numpy references define them.
 
 ``FASTMATH`` allows reassociation and contraction but not ``nnan``/``ninf``: the finiteness tests of
@@ -45,20 +46,20 @@ def _grad_clamped(slope, x, y, X0, Y0, idx, idy):
 
 @_inline
 def _classify(x, y, ux, uy, h, valid_cell, x0, y0, dx, dy, nx, ny, edge, axis, own_lo, own_hi):
-    """Flag of a particle after its update (see ``mpm.accounting_reference``)."""
+    """Flag of a particle after its update and its cell along ``axis`` (see ``mpm.accounting_reference``)."""
     if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(ux) and math.isfinite(uy)
             and math.isfinite(h)):
-        return 2
+        return 2, 0
     ci = math.floor((x - x0) / dx)
     cj = math.floor((y - y0) / dy)
     if ci < edge or ci > nx - 2 - edge or cj < edge or cj > ny - 2 - edge:
-        return 1
+        return 1, 0
     if not valid_cell[int(cj), int(ci)]:
-        return 1
+        return 1, 0
     c = ci if axis == 0 else cj
     if c < own_lo or c >= own_hi:
-        return 3
-    return 0
+        return 3, c
+    return 0, c
 
 
 @_inline
@@ -303,7 +304,7 @@ def _finish(p, ux, uy, gox, goy, slx, sly, l00, l01, l10, l11, x, y, gnx, gny, v
 
 @_jit
 def g2p_o1(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0, dx, dy, j0, i0, dt, flip, rho, g,
-           k_earth, k_act, k_pass, account, valid_cell, flags, x0, y0, nx, ny, edge, g_wave, axis, own_lo, own_hi):
+           k_earth, k_act, k_pass, account, valid_cell, flags, hist, x0, y0, nx, ny, edge, g_wave, axis, own_lo, own_hi):
     idx = 1.0 / dx
     idy = 1.0 / dy
     half_rg = 0.5 * rho * g
@@ -315,6 +316,7 @@ def g2p_o1(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0,
     v2_max = c_max = 0.0
     xmin = ymin = np.inf
     xmax = ymax = -np.inf
+    n_hist = hist.shape[0]
     for p in range(pos.shape[0]):
         fx = (pos[p, 0] - gx0) * idx
         fy = (pos[p, 1] - gy0) * idy
@@ -371,7 +373,7 @@ def g2p_o1(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0,
         ux, uy, h = _finish(p, ux, uy, slx, sly, slx, sly, l00, l01, l10, l11, x, y, gnx, gny, vel, volume, area,
                             height, stress, dt, half_rg, k_earth, k_act, k_pass)
         if account:
-            fl = _classify(x, y, ux, uy, h, valid_cell, x0, y0, dx, dy, nx, ny, edge, axis, own_lo, own_hi)
+            fl, c = _classify(x, y, ux, uy, h, valid_cell, x0, y0, dx, dy, nx, ny, edge, axis, own_lo, own_hi)
             flags[p] = fl
             if fl == 2:
                 n_bad += 1
@@ -381,6 +383,7 @@ def g2p_o1(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0,
             else:
                 if fl == 3:
                     n_leave += 1
+                hist[min(c, n_hist - 1)] += 1
                 m = mass[p]
                 s2 = ux * ux + uy * uy
                 s_m += m
@@ -399,7 +402,7 @@ def g2p_o1(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0,
 
 @_jit
 def g2p_o2(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0, dx, dy, j0, i0, dt, flip, rho, g,
-           k_earth, k_act, k_pass, account, valid_cell, flags, x0, y0, nx, ny, edge, g_wave, axis, own_lo, own_hi):
+           k_earth, k_act, k_pass, account, valid_cell, flags, hist, x0, y0, nx, ny, edge, g_wave, axis, own_lo, own_hi):
     idx = 1.0 / dx
     idy = 1.0 / dy
     half_rg = 0.5 * rho * g
@@ -411,6 +414,7 @@ def g2p_o2(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0,
     v2_max = c_max = 0.0
     xmin = ymin = np.inf
     xmax = ymax = -np.inf
+    n_hist = hist.shape[0]
     for p in range(pos.shape[0]):
         fx = (pos[p, 0] - gx0) * idx
         fy = (pos[p, 1] - gy0) * idy
@@ -473,7 +477,7 @@ def g2p_o2(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0,
         ux, uy, h = _finish(p, ux, uy, gox, goy, slx, sly, l00, l01, l10, l11, x, y, gnx, gny, vel, volume, area,
                             height, stress, dt, half_rg, k_earth, k_act, k_pass)
         if account:
-            fl = _classify(x, y, ux, uy, h, valid_cell, x0, y0, dx, dy, nx, ny, edge, axis, own_lo, own_hi)
+            fl, c = _classify(x, y, ux, uy, h, valid_cell, x0, y0, dx, dy, nx, ny, edge, axis, own_lo, own_hi)
             flags[p] = fl
             if fl == 2:
                 n_bad += 1
@@ -483,6 +487,7 @@ def g2p_o2(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0,
             else:
                 if fl == 3:
                     n_leave += 1
+                hist[min(c, n_hist - 1)] += 1
                 m = mass[p]
                 s2 = ux * ux + uy * uy
                 s_m += m

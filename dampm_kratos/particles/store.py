@@ -22,7 +22,7 @@ class ParticleStore:
     Parameters
     ----------
     particles : ParticleSet
-        Initial particles (copied into the store).
+        Initial particles; the store takes over its arrays (and changes them in place).
     extra : dict of str to dtype, optional
         Per-particle work arrays outside the schema (the solver's G2P flags) that follow every removal
         and arrival; arrivals get zeros.
@@ -32,13 +32,10 @@ class ParticleStore:
         self.schema = particles.schema
         self.attrs = dict(particles.attrs)
         self.n = len(particles)
-        cap = max(16, int(self.n * (1 + SPARE)))
-        self._a = {}
-        for f in self.schema:
-            a = np.empty((cap,) + f.shape, dtype=f.dtype)
-            a[: self.n] = particles[f.name]
-            self._a[f.name] = a
-        self._x = {k: np.zeros(cap, dtype=dt) for k, dt in (extra or {}).items()}
+        # the particle set's arrays are adopted, not copied (no spare rows until the first arrival): on
+        # one rank nothing ever arrives, and the memory of a run is that of its particles
+        self._a = {f.name: np.ascontiguousarray(particles[f.name]) for f in self.schema}
+        self._x = {k: np.zeros(self.n, dtype=dt) for k, dt in (extra or {}).items()}
         self._view = None
 
     def __len__(self):
