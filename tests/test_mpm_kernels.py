@@ -269,7 +269,7 @@ def test_g2p_uniform_field_is_exact(order):
 
 # --- G2P with the step's accounting ------------------------------------------------------------------------
 
-def _accounted(f_g2p, f_acc, s, nodes, flags, hist, valid, own, axis, **kw):
+def _accounted(f_g2p, f_acc, s, nodes, flags, cells, hist, valid, own, axis, **kw):
     pos, vel, area = s.pos.copy(), s.vel.copy(), s.area.copy()
     height, stress = np.empty(len(pos)), np.empty((len(pos), 3))
     X0, Y0 = s.gx0 - s.i0 * s.dx, s.gy0 - s.j0 * s.dy
@@ -278,10 +278,10 @@ def _accounted(f_g2p, f_acc, s, nodes, flags, hist, valid, own, axis, **kw):
     acc = dict(x0=X0, y0=Y0, nx=s.NX, ny=s.NY, edge=1, g_wave=9.81, axis=axis, own_lo=own[0], own_hi=own[1])
     if f_acc is None:
         st = f_g2p(pos, vel, s.mass, s.volume, area, height, stress, s.slope, np.stack(nodes, -1), valid, flags,
-                   hist, **common, **acc)
+                   cells, hist, **common, **acc)
     else:
         f_g2p(pos, vel, s.volume, area, height, stress, s.slope, np.stack(nodes, -1), **common)
-        st = f_acc(pos, vel, s.mass, height, valid, flags, hist, dx=s.dx, dy=s.dy, **acc)
+        st = f_acc(pos, vel, s.mass, height, valid, flags, cells, hist, dx=s.dx, dy=s.dy, **acc)
     return st, pos, vel
 
 
@@ -307,9 +307,11 @@ def test_g2p_accounted_matches_reference(seed, order, axis):
     fr, fg = np.empty(len(s.pos), np.uint8), np.empty(len(s.pos), np.uint8)
     n_hist = (s.NX if axis == 0 else s.NY) - 8          # the last bin also takes the cells beyond it
     hr, hg = np.ones(n_hist, np.int64), np.ones(n_hist, np.int64)
-    ref, rpos, rvel = _accounted(mpm.g2p_reference, mpm.accounting_reference, s, nodes, fr, hr, valid, own, axis,
+    cr, cg = np.empty(len(s.pos), np.int64), np.empty(len(s.pos), np.int64)
+    ref, rpos, rvel = _accounted(mpm.g2p_reference, mpm.accounting_reference, s, nodes, fr, cr, hr, valid, own, axis,
                                  **kw)
-    got, gpos, gvel = _accounted(mpm.g2p_accounted, None, s, nodes, fg, hg, valid, own, axis, **kw)
+    got, gpos, gvel = _accounted(mpm.g2p_accounted, None, s, nodes, fg, cg, hg, valid, own, axis, **kw)
+    assert np.array_equal(cr, cg) and np.all((cr >= 0) == ((fr == 0) | (fr == 3)))
     assert np.array_equal(fr, fg)
     assert np.array_equal(hr, hg) and hr.sum() == n_hist + np.count_nonzero((fr == 0) | (fr == 3))
     for flag in (mpm.FLAG_KEEP, mpm.FLAG_GONE, mpm.FLAG_NONFINITE, mpm.FLAG_LEAVING):
@@ -332,3 +334,24 @@ def test_column_stats_matches_reference():
     b = mpm.column_stats_reference(s.pos, s.vel, s.mass, s.height, 9.81)
     assert a[4] == b[4] == 1
     assert np.allclose(a, b, rtol=1e-12)
+
+
+@needs_numba
+@pytest.mark.parametrize("seed", SEEDS)
+def test_update_peaks_matches_reference(seed):
+    s = State(seed + 60, 1)
+    rng = s.rng
+    grid = np.zeros((s.ny, s.nx, 7))
+    grid[..., 5] = rng.uniform(0.0, 2.0, (s.ny, s.nx)) * s.dx * s.dy * (rng.random((s.ny, s.nx)) > 0.3)
+    nodes = rng.normal(0.0, 5.0, (s.ny, s.nx, 4))
+    shape = (s.NY, s.NX)
+    ref = [rng.uniform(0, 1, shape), rng.uniform(0, 5, shape), rng.uniform(0, 5e3, shape),
+           np.where(rng.random(shape) > 0.5, np.inf, 3.0)]
+    got = [a.copy() for a in ref]
+    kw = dict(j0=s.j0, i0=s.i0, cell_area=s.dx * s.dy, rho=1000.0, threshold=0.05, time=7.5)
+    mpm.update_peaks_reference(grid, nodes, *ref, **kw)
+    mpm.update_peaks(grid, nodes, *got, **kw)
+    for a, b in zip(got[:3], ref[:3]):
+        assert close(a, b, 1e-14)
+    assert np.array_equal(got[3], ref[3])
+    assert np.any(ref[3] == 7.5) and np.any(ref[3] == 3.0) and np.any(np.isinf(ref[3]))

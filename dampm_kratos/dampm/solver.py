@@ -143,7 +143,8 @@ class Solver:
 
     @p.setter
     def p(self, particles: ParticleSet):
-        self._store = ParticleStore(particles, extra={"flags": np.uint8})
+        self._store = ParticleStore(particles, extra={"flags": np.uint8, "cell": np.int64})
+        self._cells_axis = None  # strip axis of the cells G2P wrote (None: not valid for these particles)
         self._ext = None        # global CFL speed, extent and count, from the last step's reductions
         self._leaving = 0       # particles flagged as having left their strip, over all ranks
         self._hist, self._hist_axis = None, None
@@ -251,13 +252,18 @@ class Solver:
         return float(counts.max() / mean) if mean > 0 else 1.0
 
     def _axis_cells(self, axis, index):
-        """Global cell index along ``axis`` of the particles ``index`` (the kernels' rounding)."""
+        """Global cell index along ``axis`` of the particles ``index`` (the kernels' rounding): from the
+        last G2P when it wrote them for this axis, else computed."""
+        if self._cells_axis == axis:
+            return self._store.extra("cell")[index]
         t = self.terrain
         x = self.p["position"][index, axis]
-        return np.floor((x - (t.x0, t.y0)[axis]) / (t.dx, t.dy)[axis]).astype(np.int64)
+        return np.floor((x - (t.x0, t.y0)[axis]) * (1.0 / (t.dx, t.dy)[axis])).astype(np.int64)
 
     def _migrate(self, out, dest):
-        """Send the particles ``out`` to the ranks ``dest`` and take in the arrivals (collective)."""
+        """Send the particles ``out`` to the ranks ``dest`` and take in the arrivals (collective).
+
+        The arrivals' cells are not known until the next G2P (which is the next use of them)."""
         send = [None] * self.dec.size
         for r in np.unique(dest):
             send[int(r)] = self._store.take(out[dest == r])
@@ -323,34 +329,24 @@ class Solver:
         flags = self._store.extra("flags")
         hist = np.zeros((t.nx if self.dec.axis == 0 else t.ny) if self.dec.size > 1 else 1, dtype=np.int64)
         st = mpm.g2p_accounted(pos, vel, p["mass"], p["volume"], p["area"], p["height"], p["stress"], tf.slope,
-                               nodes, tf.valid_cell, flags, hist, gx0=gx0, gy0=gy0, dx=t.dx, dy=t.dy, j0=j0, i0=i0,
+                               nodes, tf.valid_cell, flags, self._store.extra("cell"), hist, gx0=gx0, gy0=gy0, dx=t.dx, dy=t.dy, j0=j0, i0=i0,
                                order=ph.order, dt=dt, flip=ph.flip, rho=ph.rho, g=ph.g, k_earth=ph.k_earth,
                                k_act=ph.k_act, k_pass=ph.k_pass, x0=t.x0, y0=t.y0, nx=t.nx, ny=t.ny, edge=EDGE,
                                g_wave=self._g_wave, axis=self.dec.axis, own_lo=own_lo, own_hi=own_hi)
         self.time += dt
         self.step_count += 1
         self.dt = dt
+        self._cells_axis = self.dec.axis
         self._peaks(grid, nodes, box)
         if st[_ST["gone"]] and not st[_ST["nonfinite"]]:
             self._store.remove(np.flatnonzero(flags == mpm.FLAG_GONE))
         return self._row(st, hist)
 
     def _peaks(self, grid, nodes, box):
-        j0, i0, ny, nx = box
-        t = self.terrain
-        h = grid[..., 5] / (t.dx * t.dy)
-        sp = np.hypot(nodes[..., 0], nodes[..., 1])
-        sl = (slice(j0, j0 + ny), slice(i0, i0 + nx))
-        pk = self.peaks
-        np.maximum(pk.thickness[sl], h, out=pk.thickness[sl])
-        # speed and pressure only where the flow is at least arrival_threshold thick: the velocity of a node
-        # that only the far tail of a stencil reaches (tiny mass) is not a flow speed
-        wet = h >= self.arrival_threshold
-        np.maximum(pk.speed[sl], np.where(wet, sp, 0.0), out=pk.speed[sl])
-        np.maximum(pk.pressure[sl], np.where(wet, self.phys.rho * sp * sp, 0.0), out=pk.pressure[sl])
-        arr = pk.arrival[sl]
-        new = (h >= self.arrival_threshold) & ~np.isfinite(arr)
-        arr[new] = self.time
+        j0, i0, _, _ = box
+        t, pk = self.terrain, self.peaks
+        mpm.update_peaks(grid, nodes, pk.thickness, pk.speed, pk.pressure, pk.arrival, j0=j0, i0=i0,
+                         cell_area=t.dx * t.dy, rho=self.phys.rho, threshold=self.arrival_threshold, time=self.time)
 
     def _row(self, st, hist):
         """Reduce this step's accounting over the ranks (one sum, one max); the time-series row."""

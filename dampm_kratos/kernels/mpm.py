@@ -32,7 +32,7 @@ from .basal import BINGHAM, COULOMB, FRICTIONLESS, H_DRY, HERSCHEL_BULKLEY, VOEL
 from .interp import bilinear_reference, numba
 
 __all__ = ["GRID_FIELDS", "NODE_FIELDS", "STATS", "FLAG_KEEP", "FLAG_GONE", "FLAG_NONFINITE", "FLAG_LEAVING",
-           "p2g", "grid_update", "g2p", "g2p_accounted", "column_stats", "outside", "stress_reference",
+           "p2g", "grid_update", "g2p", "g2p_accounted", "update_peaks", "column_stats", "outside", "stress_reference",
            "FRICTIONLESS", "COULOMB", "VOELLMY", "BINGHAM", "HERSCHEL_BULKLEY", "H_DRY"]
 
 #: P2G accumulators, the last axis of the grid block ``grid[..., k]`` (one cache line per node):
@@ -294,8 +294,8 @@ def outside_reference(pos, x0, y0, dx, dy, nx, ny, edge, valid_cell, keep):
     Returns ``(removed, nonfinite)``: how many are not kept, and how many of those have a non-finite
     position (a fault, never booked as outflow).
     """
-    ci = np.floor((pos[:, 0] - x0) / dx)
-    cj = np.floor((pos[:, 1] - y0) / dy)
+    ci = np.floor((pos[:, 0] - x0) * (1.0 / dx))     # the cell rule of every kernel: times 1/dx
+    cj = np.floor((pos[:, 1] - y0) * (1.0 / dy))
     fin = np.isfinite(ci) & np.isfinite(cj)
     ok = fin & (ci >= edge) & (ci <= nx - 2 - edge) & (cj >= edge) & (cj <= ny - 2 - edge)
     k = ok.copy()
@@ -304,7 +304,7 @@ def outside_reference(pos, x0, y0, dx, dy, nx, ny, edge, valid_cell, keep):
     return int((~k).sum()), int((~fin).sum())
 
 
-def accounting_reference(pos, vel, mass, height, valid_cell, flags, hist, *, x0, y0, dx, dy, nx, ny, edge, g_wave,
+def accounting_reference(pos, vel, mass, height, valid_cell, flags, cells, hist, *, x0, y0, dx, dy, nx, ny, edge, g_wave,
                          axis, own_lo, own_hi):
     """Flag each particle and reduce the kept ones (the end of a step; :data:`STATS`).
 
@@ -319,6 +319,8 @@ def accounting_reference(pos, vel, mass, height, valid_cell, flags, hist, *, x0,
         (off the usable DTM, cells ``edge .. n-2-edge``, or on a nodata cell: outflow),
         :data:`FLAG_LEAVING` (kept, but its cell along the strip ``axis`` lies outside
         ``[own_lo, own_hi)``), else :data:`FLAG_KEEP`.
+    cells : ndarray of int64, shape (n,)
+        Output: the global cell index along ``axis`` of each kept particle, −1 for the others.
     hist : ndarray of int64, shape (m,)
         Output (added to): kept particles per global cell index along ``axis`` (the last bin also
         counts the cells beyond it); the solver balances its strips with it.
@@ -337,14 +339,42 @@ def accounting_reference(pos, vel, mass, height, valid_cell, flags, hist, *, x0,
     keep = np.empty(len(pos), bool)
     outside_reference(np.where(fin[:, None], pos, np.nan), x0, y0, dx, dy, nx, ny, edge, valid_cell, keep)
     with np.errstate(invalid="ignore"):
-        c = np.floor((pos[:, axis] - (x0, y0)[axis]) / (dx, dy)[axis])
+        c = np.floor((pos[:, axis] - (x0, y0)[axis]) * (1.0 / (dx, dy)[axis]))
     leaving = keep & ((c < own_lo) | (c >= own_hi))
     hist += np.bincount(np.minimum(c[keep].astype(np.int64), len(hist) - 1), minlength=len(hist))
+    cells[:] = np.where(keep, np.nan_to_num(c), -1).astype(np.int64)
     flags[:] = np.where(~fin, FLAG_NONFINITE, np.where(~keep, FLAG_GONE, np.where(leaving, FLAG_LEAVING, FLAG_KEEP)))
     st = column_stats_reference(pos[keep], vel[keep], mass[keep], height[keep], g_wave)
     st[4] = float((~fin).sum())
     gone = fin & ~keep
     return np.concatenate([st, [float(gone.sum()), float(mass[gone].sum()), float(leaving.sum())]])
+
+
+def update_peaks_reference(grid, nodes, thickness, speed, pressure, arrival, *, j0, i0, cell_area, rho, threshold,
+                           time):
+    """Fold one step's nodal fields into the peak fields of the whole DTM (in place).
+
+    Parameters
+    ----------
+    grid, nodes : ndarray, shape (ny, nx, 7) and (ny, nx, 4)
+        P2G sums and nodal update of the local box starting at DTM node ``(j0, i0)``.
+    thickness, speed, pressure, arrival : ndarray, shape (NY, NX)
+        Peak thickness ``Σ w V / (dx dy)`` [m], speed [m/s], pressure ``ρ v²`` [Pa] and first arrival
+        time [s] (inf before). Speed, pressure and arrival count only where the thickness is at least
+        ``threshold`` [m]: the velocity of a node that only the far tail of a stencil reaches is not a
+        flow speed.
+    cell_area, rho, time : float
+    """
+    ny, nx = grid.shape[:2]
+    sl = (slice(j0, j0 + ny), slice(i0, i0 + nx))
+    h = grid[..., 5] / cell_area
+    v2 = nodes[..., 0] ** 2 + nodes[..., 1] ** 2
+    np.maximum(thickness[sl], h, out=thickness[sl])
+    wet = h >= threshold
+    np.maximum(speed[sl], np.where(wet, np.sqrt(v2), 0.0), out=speed[sl])
+    np.maximum(pressure[sl], np.where(wet, rho * v2, 0.0), out=pressure[sl])
+    arr = arrival[sl]
+    arr[wet & ~np.isfinite(arr)] = time
 
 
 # --- dispatch: compiled kernels when numba is present ----------------------------------------------------
@@ -381,6 +411,7 @@ def grid_update(grid, slope, hessian, nodes, *, j0, i0, dt, g, dx, dy, rho, mode
 _NO_CELLS = np.zeros((1, 1), dtype=np.bool_)
 _NO_FLAGS = np.zeros(0, dtype=np.uint8)
 _NO_HIST = np.zeros(1, dtype=np.int64)
+_NO_CELLS_OUT = np.zeros(0, dtype=np.int64)
 
 
 def g2p(pos, vel, volume, area, height, stress, slope, nodes, *, gx0, gy0, dx, dy, j0, i0, order, dt, flip, rho,
@@ -393,27 +424,38 @@ def g2p(pos, vel, volume, area, height, stress, slope, nodes, *, gx0, gy0, dx, d
     f = _c.g2p_o1 if order == 1 else _c.g2p_o2
     f(pos, vel, volume, volume, area, height, stress, slope, nodes, float(gx0), float(gy0), float(dx),
       float(dy), int(j0), int(i0), float(dt), float(flip), float(rho), float(g), float(k_earth), float(k_act),
-      float(k_pass), False, _NO_CELLS, _NO_FLAGS, _NO_HIST, 0.0, 0.0, 0, 0, 0, 0.0, 0, 0, 0)
+      float(k_pass), False, _NO_CELLS, _NO_FLAGS, _NO_CELLS_OUT, _NO_HIST, 0.0, 0.0, 0, 0, 0, 0.0, 0, 0, 0)
 
 
-def g2p_accounted(pos, vel, mass, volume, area, height, stress, slope, nodes, valid_cell, flags, hist, *, gx0, gy0,
+def g2p_accounted(pos, vel, mass, volume, area, height, stress, slope, nodes, valid_cell, flags, cells, hist, *, gx0,
+                  gy0,
                   dx, dy, j0, i0, order, dt, flip, rho, g, k_earth, k_act=-1.0, k_pass=-1.0, x0, y0, nx, ny,
                   edge, g_wave, axis=0, own_lo=-(2 ** 62), own_hi=2 ** 62):
     """:func:`g2p` followed by :func:`accounting_reference`, in one pass over the particles.
 
-    Returns the accounting array (:data:`STATS`, shape (14,)), writes ``flags`` and adds into ``hist``.
+    Returns the accounting array (:data:`STATS`, shape (14,)), writes ``flags`` and ``cells`` and adds
+    into ``hist``.
     """
     if _c is None:
         g2p_reference(pos, vel, volume, area, height, stress, slope, nodes, gx0=gx0, gy0=gy0, dx=dx, dy=dy, j0=j0,
                       i0=i0, order=order, dt=dt, flip=flip, rho=rho, g=g, k_earth=k_earth, k_act=k_act,
                       k_pass=k_pass)
-        return accounting_reference(pos, vel, mass, height, valid_cell, flags, hist, x0=x0, y0=y0, dx=dx, dy=dy, nx=nx,
+        return accounting_reference(pos, vel, mass, height, valid_cell, flags, cells, hist, x0=x0, y0=y0, dx=dx, dy=dy, nx=nx,
                                     ny=ny, edge=edge, g_wave=g_wave, axis=axis, own_lo=own_lo, own_hi=own_hi)
     f = _c.g2p_o1 if order == 1 else _c.g2p_o2
     return f(pos, vel, mass, volume, area, height, stress, slope, nodes, float(gx0), float(gy0), float(dx),
              float(dy), int(j0), int(i0), float(dt), float(flip), float(rho), float(g), float(k_earth),
-             float(k_act), float(k_pass), True, valid_cell, flags, hist, float(x0), float(y0), int(nx), int(ny),
+             float(k_act), float(k_pass), True, valid_cell, flags, cells, hist, float(x0), float(y0), int(nx), int(ny),
              int(edge), float(g_wave), int(axis), int(max(own_lo, -(2 ** 62))), int(min(own_hi, 2 ** 62)))
+
+
+def update_peaks(grid, nodes, thickness, speed, pressure, arrival, *, j0, i0, cell_area, rho, threshold, time):
+    """Compiled :func:`update_peaks_reference`."""
+    if _c is None:
+        return update_peaks_reference(grid, nodes, thickness, speed, pressure, arrival, j0=j0, i0=i0,
+                                      cell_area=cell_area, rho=rho, threshold=threshold, time=time)
+    _c.update_peaks(grid, nodes, thickness, speed, pressure, arrival, int(j0), int(i0), float(cell_area), float(rho),
+                    float(threshold), float(time))
 
 
 def column_stats(pos, vel, mass, height, g):

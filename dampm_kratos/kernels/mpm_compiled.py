@@ -304,7 +304,7 @@ def _finish(p, ux, uy, gox, goy, slx, sly, l00, l01, l10, l11, x, y, gnx, gny, v
 
 @_jit
 def g2p_o1(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0, dx, dy, j0, i0, dt, flip, rho, g,
-           k_earth, k_act, k_pass, account, valid_cell, flags, hist, x0, y0, nx, ny, edge, g_wave, axis, own_lo, own_hi):
+           k_earth, k_act, k_pass, account, valid_cell, flags, cells, hist, x0, y0, nx, ny, edge, g_wave, axis, own_lo, own_hi):
     idx = 1.0 / dx
     idy = 1.0 / dy
     half_rg = 0.5 * rho * g
@@ -375,6 +375,7 @@ def g2p_o1(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0,
         if account:
             fl, c = _classify(x, y, ux, uy, h, valid_cell, x0, y0, dx, dy, nx, ny, edge, axis, own_lo, own_hi)
             flags[p] = fl
+            cells[p] = c if fl == 0 or fl == 3 else -1
             if fl == 2:
                 n_bad += 1
             elif fl == 1:
@@ -402,7 +403,7 @@ def g2p_o1(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0,
 
 @_jit
 def g2p_o2(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0, dx, dy, j0, i0, dt, flip, rho, g,
-           k_earth, k_act, k_pass, account, valid_cell, flags, hist, x0, y0, nx, ny, edge, g_wave, axis, own_lo, own_hi):
+           k_earth, k_act, k_pass, account, valid_cell, flags, cells, hist, x0, y0, nx, ny, edge, g_wave, axis, own_lo, own_hi):
     idx = 1.0 / dx
     idy = 1.0 / dy
     half_rg = 0.5 * rho * g
@@ -479,6 +480,7 @@ def g2p_o2(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0,
         if account:
             fl, c = _classify(x, y, ux, uy, h, valid_cell, x0, y0, dx, dy, nx, ny, edge, axis, own_lo, own_hi)
             flags[p] = fl
+            cells[p] = c if fl == 0 or fl == 3 else -1
             if fl == 2:
                 n_bad += 1
             elif fl == 1:
@@ -502,6 +504,28 @@ def g2p_o2(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0,
                 ymax = max(ymax, y)
     return np.array([s_m, s_ke, s_mx, s_my, n_bad, math.sqrt(v2_max), c_max, xmin, xmax, ymin, ymax, n_gone, m_gone, n_leave],
                     dtype=np.float64)
+
+
+# --- peak fields -------------------------------------------------------------------------------------------
+@_jit
+def update_peaks(grid, nodes, thickness, speed, pressure, arrival, j0, i0, cell_area, rho, threshold, time):
+    ny, nx = grid.shape[0], grid.shape[1]
+    for j in range(ny):
+        for i in range(nx):
+            h = grid[j, i, 5] / cell_area
+            J = j0 + j
+            I = i0 + i
+            if h > thickness[J, I]:
+                thickness[J, I] = h
+            if h >= threshold:
+                v2 = nodes[j, i, 0] * nodes[j, i, 0] + nodes[j, i, 1] * nodes[j, i, 1]
+                v = math.sqrt(v2)
+                if v > speed[J, I]:
+                    speed[J, I] = v
+                if rho * v2 > pressure[J, I]:
+                    pressure[J, I] = rho * v2
+                if not math.isfinite(arrival[J, I]):
+                    arrival[J, I] = time
 
 
 # --- reductions without a G2P (first step, restart) and the outflow test ----------------------------------
