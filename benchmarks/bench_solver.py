@@ -87,14 +87,19 @@ def run(cfg, args):
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--worker", nargs=5, help=argparse.SUPPRESS)
+    ap.add_argument("--table", action="store_true", help="only rewrite RESULTS.md from results/solver.json")
     ap.add_argument("--quick", action="store_true", help="10^5 particles only, short runs")
     ap.add_argument("--steps", type=int, default=0,
                     help="timed steps per configuration (default 8e7 / N: 800 at 10^5, 80 at 10^6)")
     ap.add_argument("--warm", type=int, default=30, help="untimed steps first")
+    ap.add_argument("--repeat", type=int, default=3, help="fresh processes per configuration (fastest kept)")
     a = ap.parse_args()
     if a.worker:
         n, shape, steps, warm, bbox = a.worker
         worker(int(float(n)), shape, int(steps), int(warm), bbox or None)
+        return
+    if a.table:
+        _results_md(json.loads((HERE / "results" / "solver.json").read_text()))
         return
     if not DATA.exists():
         print(f"bench_solver: needs {DATA} (../shared/data); skipped", file=sys.stderr)
@@ -105,19 +110,34 @@ def main():
     results = []
     for n in sizes:
         for shape in ("linear", "quadratic"):
+            # this VM is shared and noisy: each configuration runs --repeat times, interleaved with the
+            # other rank count, and the table keeps the fastest (the machine's speed) and the median
+            reps = {1: [], 2: []}
+            for _ in range(a.repeat):
+                for ranks in (1, 2):
+                    reps[ranks].append(run({"n": n, "shape": shape, "ranks": ranks}, a))
             for ranks in (1, 2):
-                r = run({"n": n, "shape": shape, "ranks": ranks}, a)
+                rs = sorted(reps[ranks], key=lambda r: r["ms_per_step"])
+                r = dict(rs[0])
+                r["ms_per_step_all"] = [x["ms_per_step"] for x in reps[ranks]]
+                r["ms_per_step_median"] = float(sorted(r["ms_per_step_all"])[len(rs) // 2])
                 results.append(r)
-                print(f"N={r['n']:>8} {shape:9} ranks={ranks}: {r['particle_steps_per_s']:.3g} particle-steps/s, "
-                      f"{r['ms_per_step']:.2f} ms/step, {r['bytes_per_particle']:.0f} B/particle", flush=True)
+                print(f"N={r['n']:>8} {shape:9} ranks={ranks}: {r['particle_steps_per_s']:.3g} particle-steps/s "
+                      f"(best of {len(rs)}), {r['ms_per_step']:.2f} ms/step (median {r['ms_per_step_median']:.2f}), "
+                      f"{r['bytes_per_particle']:.0f} B/particle", flush=True)
     # active region: the full DTM against a crop of half its area around the flow (same flow, same steps)
     crop = "[255400.0, 378600.0, 256700.0, 381880.0]"
     dtm = []
+    best = {}
+    for _ in range(a.repeat):
+        for bbox in ("", crop):
+            r = run({"n": 100_000, "shape": "quadratic", "ranks": 1, "bbox": bbox}, a)
+            r["bbox"] = bbox or "full"
+            if bbox not in best or r["ms_per_step"] < best[bbox]["ms_per_step"]:
+                best[bbox] = r
     for bbox in ("", crop):
-        r = run({"n": 100_000, "shape": "quadratic", "ranks": 1, "bbox": bbox}, a)
-        r["bbox"] = bbox or "full"
-        dtm.append(r)
-        print(f"DTM {r['dtm']}: {r['ms_per_step']:.2f} ms/step", flush=True)
+        dtm.append(best[bbox])
+        print(f"DTM {best[bbox]['dtm']}: {best[bbox]['ms_per_step']:.2f} ms/step (best of {a.repeat})", flush=True)
     out = {"machine": {"cpu": _cpu(), "python": platform.python_version(), "date": time.strftime("%Y-%m-%dT%H:%M:%S%z")},
            "runs": results, "dtm_size": dtm}
     (HERE / "results").mkdir(exist_ok=True)
@@ -139,19 +159,37 @@ def _results_md(out):
              "Particle-steps per second on the avaAlr terrain (5 m DTM, 417 x 915 nodes), release polygon, Voellmy "
              "(mu 0.155, xi 4000 m/s2), curvature term on, CFL 0.4; each configuration a fresh process, "
              "30 untimed steps, then the same number of timed steps on 1 and 2 ranks (800 at 10^5, 80 at 10^6 "
-             "particles; the same states, no outflow yet), one thread per rank. "
+             "particles; the same states, no outflow yet), one thread per rank; each configuration 3 fresh "
+             "processes interleaved with the other rank count, the fastest shown (median in brackets: this "
+             "shared VM is noisy). "
              f"Machine: {out['machine']['cpu']}, 2 cores; {out['machine']['date']}. "
              "Reproduce: `.venv/bin/python benchmarks/bench_solver.py`.", "",
-             "| N | shape | ranks | particle-steps/s | ms/step | speed-up | bytes/particle (peak RSS) |",
+             "| N | shape | ranks | particle-steps/s | ms/step (median) | speed-up (of medians) | bytes/particle (peak RSS) |",
              "|---:|---|---:|---:|---:|---:|---:|"]
     base = {}
     for r in out["runs"]:
         key = (r["n"] // 1000, r["shape"])
         if r["ranks"] == 1:
-            base[key] = r["particle_steps_per_s"]
-        sp = r["particle_steps_per_s"] / base[key] if key in base else float("nan")
+            base[key] = r
+        b = base.get(key)
+        sp = b["ms_per_step"] / r["ms_per_step"] if b else float("nan")
+        spm = b["ms_per_step_median"] / r["ms_per_step_median"] if b else float("nan")
         lines.append(f"| {r['n']:,} | {r['shape']} | {r['ranks']} | {r['particle_steps_per_s']:.3g} | "
-                     f"{r['ms_per_step']:.2f} | {sp:.2f} | {r['bytes_per_particle']:.0f} |")
+                     f"{r['ms_per_step']:.2f} ({r['ms_per_step_median']:.2f}) | {sp:.2f} ({spm:.2f}) | "
+                     f"{r['bytes_per_particle']:.0f} |")
+    runs = {(r["n"] // 1000, r["shape"], r["ranks"]): r for r in out["runs"]}
+    verdict = []
+    for (n, shape, ranks), r in sorted(runs.items()):
+        if ranks == 1:
+            target = 2e7 if shape == "linear" else 1e7
+            ok = r["particle_steps_per_s"] >= target
+            verdict.append(f"{shape} N={r['n']:,}: {r['particle_steps_per_s']:.3g} ({'met' if ok else 'MISSED'}, "
+                           f"target {target:.0e})")
+        elif (n, shape, 1) in runs:
+            sp = runs[(n, shape, 1)]["ms_per_step"] / r["ms_per_step"]
+            verdict.append(f"{shape} N={r['n']:,} on 2 ranks: speed-up {sp:.2f} ({'met' if sp >= 1.7 else 'MISSED'}, "
+                           "target 1.7)")
+    lines += ["", "Targets (issue 3, fastest runs): " + "; ".join(verdict) + "."]
     d = out["dtm_size"]
     lines += ["", f"Active region: the same flow on the full DTM ({d[0]['dtm'][1]} x {d[0]['dtm'][0]} nodes) costs "
               f"{d[0]['ms_per_step']:.2f} ms/step, on a crop of about half its area ({d[1]['dtm'][1]} x {d[1]['dtm'][0]}) "
