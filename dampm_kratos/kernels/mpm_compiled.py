@@ -50,8 +50,8 @@ def _classify(x, y, ux, uy, h, valid_cell, x0, y0, dx, dy, nx, ny, edge, axis, o
     if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(ux) and math.isfinite(uy)
             and math.isfinite(h)):
         return 2, 0
-    ci = math.floor((x - x0) / dx)
-    cj = math.floor((y - y0) / dy)
+    ci = math.floor((x - x0) * (1.0 / dx))      # the cell rule of mpm.outside_reference
+    cj = math.floor((y - y0) * (1.0 / dy))
     if ci < edge or ci > nx - 2 - edge or cj < edge or cj > ny - 2 - edge:
         return 1, 0
     if not valid_cell[int(cj), int(ci)]:
@@ -111,9 +111,10 @@ def p2g_o1(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy, grid):
     """Linear P2G, accumulating runs of consecutive particles in one cell in registers.
 
     The four corner sums of the 7 fields of a cell are kept in scalars while the particles stay in that
-    cell and added to the grid when the cell changes: a particle costs 28 register additions instead
-    of 28 read-modify-writes of memory when the particles are ordered by cell (the solver sorts them
-    every few steps), and the same as a plain scatter when they are not.
+    cell and added to the grid when the cell changes: a particle of a run costs 28 register additions
+    instead of 28 read-modify-writes of memory. Particles generated on a lattice keep runs of about ten
+    along a row through a whole runout; sorting by cell gives runs of hundreds, but one step later they
+    are back to about ten (measured on avaAlr), so the solver does not sort. Returns the number of runs.
     """
     idx = 1.0 / dx
     idy = 1.0 / dy
@@ -287,7 +288,11 @@ def _finish(p, ux, uy, gox, goy, slx, sly, l00, l01, l10, l11, x, y, gnx, gny, v
     J = (1.0 + dt * l00) * (1.0 + dt * l11) - dt * dt * l01 * l10
     a = area[p] * J
     area[p] = a
-    h = volume[p] / a
+    vol = volume[p]
+    # h = V / A and P = ½ K ρ g h² / (1 + |∇Z|²) with one division
+    q = 1.0 + slx * slx + sly * sly
+    inv = 1.0 / (a * a * q)
+    h = vol * a * q * inv
     height[p] = h
     if k_act < 0.0:
         K = k_earth
@@ -295,7 +300,7 @@ def _finish(p, ux, uy, gox, goy, slx, sly, l00, l01, l10, l11, x, y, gnx, gny, v
         K = k_act
     else:
         K = k_pass
-    P = half_rg * K * h * h / (1.0 + slx * slx + sly * sly)
+    P = half_rg * K * vol * vol * inv
     stress[p, 0] = -P
     stress[p, 1] = -P
     stress[p, 2] = 0.0
@@ -313,7 +318,7 @@ def g2p_o1(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0,
     s_m = s_ke = s_mx = s_my = 0.0
     n_bad = n_gone = n_leave = 0
     m_gone = 0.0
-    v2_max = c_max = 0.0
+    v2_max = c2_max = 0.0
     xmin = ymin = np.inf
     xmax = ymax = -np.inf
     n_hist = hist.shape[0]
@@ -392,12 +397,14 @@ def g2p_o1(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0,
                 s_mx += m * x
                 s_my += m * y
                 v2_max = max(v2_max, s2)
-                c_max = max(c_max, math.sqrt(s2) + math.sqrt(g_wave * max(h, 0.0)))
+                # (|v| + sqrt(g h))² with one square root
+                gh = g_wave * max(h, 0.0)
+                c2_max = max(c2_max, s2 + gh + 2.0 * math.sqrt(s2 * gh))
                 xmin = min(xmin, x)
                 xmax = max(xmax, x)
                 ymin = min(ymin, y)
                 ymax = max(ymax, y)
-    return np.array([s_m, s_ke, s_mx, s_my, n_bad, math.sqrt(v2_max), c_max, xmin, xmax, ymin, ymax, n_gone, m_gone, n_leave],
+    return np.array([s_m, s_ke, s_mx, s_my, n_bad, math.sqrt(v2_max), math.sqrt(c2_max), xmin, xmax, ymin, ymax, n_gone, m_gone, n_leave],
                     dtype=np.float64)
 
 
@@ -412,7 +419,7 @@ def g2p_o2(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0,
     s_m = s_ke = s_mx = s_my = 0.0
     n_bad = n_gone = n_leave = 0
     m_gone = 0.0
-    v2_max = c_max = 0.0
+    v2_max = c2_max = 0.0
     xmin = ymin = np.inf
     xmax = ymax = -np.inf
     n_hist = hist.shape[0]
@@ -497,12 +504,14 @@ def g2p_o2(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0,
                 s_mx += m * x
                 s_my += m * y
                 v2_max = max(v2_max, s2)
-                c_max = max(c_max, math.sqrt(s2) + math.sqrt(g_wave * max(h, 0.0)))
+                # (|v| + sqrt(g h))² with one square root
+                gh = g_wave * max(h, 0.0)
+                c2_max = max(c2_max, s2 + gh + 2.0 * math.sqrt(s2 * gh))
                 xmin = min(xmin, x)
                 xmax = max(xmax, x)
                 ymin = min(ymin, y)
                 ymax = max(ymax, y)
-    return np.array([s_m, s_ke, s_mx, s_my, n_bad, math.sqrt(v2_max), c_max, xmin, xmax, ymin, ymax, n_gone, m_gone, n_leave],
+    return np.array([s_m, s_ke, s_mx, s_my, n_bad, math.sqrt(v2_max), math.sqrt(c2_max), xmin, xmax, ymin, ymax, n_gone, m_gone, n_leave],
                     dtype=np.float64)
 
 
@@ -567,8 +576,8 @@ def outside(pos, x0, y0, dx, dy, nx, ny, edge, valid_cell, keep):
     gone = 0
     bad = 0
     for p in range(pos.shape[0]):
-        fx = (pos[p, 0] - x0) / dx
-        fy = (pos[p, 1] - y0) / dy
+        fx = (pos[p, 0] - x0) * (1.0 / dx)
+        fy = (pos[p, 1] - y0) * (1.0 / dy)
         ok = False
         if not (math.isfinite(fx) and math.isfinite(fy)):
             bad += 1
