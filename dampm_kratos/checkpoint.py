@@ -19,7 +19,6 @@ other number.
 """
 from __future__ import annotations
 
-import json
 import re
 from pathlib import Path
 
@@ -27,7 +26,7 @@ import numpy as np
 
 from .errors import InputError
 from .io.atomic import atomic_path
-from .io.particle_files import FORMAT, SCHEMA_VERSION, _root_attrs, open_h5, read_h5_group, root_attrs
+from .io.particle_files import FORMAT, _root_attrs, open_h5, read_h5_group, root_attrs
 from .particles.particleset import ParticleSet
 
 PEAK_NAMES = ("thickness", "speed", "pressure", "arrival")

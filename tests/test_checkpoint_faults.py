@@ -9,7 +9,6 @@ release polygon (GeoJSON with a ``crs`` member, EPSG:32632) of 1.5 m, Coulomb fr
 from __future__ import annotations
 
 import json
-import math
 import re
 import shutil
 from pathlib import Path

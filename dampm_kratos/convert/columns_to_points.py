@@ -27,7 +27,7 @@ import math
 import numpy as np
 
 from ..errors import InputError
-from ..kernels.interp import bilinear, numba
+from ..kernels.interp import numba
 from ..particles.particleset import ParticleSet
 from ..particles.schema import POINTS3D
 

@@ -13,16 +13,11 @@
 """
 from __future__ import annotations
 
-import json
 import os
-from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
-from ..io.particle_files import FORMAT, SCHEMA_VERSION
 from ..particles.schema import POINTS3D
-from .columns_to_points import points_per_column
 
 #: points per block of the streamed conversion: a rank converts a block into reused buffers (about
 #: 156 B per point, 10 MB) and writes it at its file offset before the next one

@@ -11,10 +11,9 @@ import numpy as np
 
 from .. import __version__
 from ..errors import InputError, MemoryLimitError
-from ..io.atomic import atomic_path
 from ..io.particle_files import FORMAT, SCHEMA_VERSION, open_h5, read_h5_group, root_attrs
 from ..particles.particleset import ParticleSet
-from ..particles.schema import COLUMNS, POINTS3D
+from ..particles.schema import POINTS3D
 from .columns_to_points import ConvertOptions, check_columns, convert_columns, nonfinite_columns, points_per_column
 from .distributed import BLOCK_POINTS, block_bounds, chunk_bounds, create_points_file, write_rows
 

@@ -303,7 +303,6 @@ class _Constant:
 
 
 def _from_raster(terrain, section, kind):
-    import rasterio
     from rasterio.features import shapes
     import shapely
     path = Path(section.path)

@@ -200,7 +200,7 @@ def read_terrain(path, *, crs=None, bbox=None, window=None, nodata: str = "error
         Required for a geographic (degree) DTM.
     """
     import rasterio
-    from rasterio.windows import Window, from_bounds
+    from rasterio.windows import from_bounds
 
     path = Path(path)
     with _open_raster(path, "terrain.path") as src:
