@@ -33,14 +33,16 @@ def _grad_clamped(slope, x, y, X0, Y0, idx, idy):
     ny, nx = slope.shape[0], slope.shape[1]
     fx = min(max((x - X0) * idx, 0.0), nx - 1.0)
     fy = min(max((y - Y0) * idy, 0.0), ny - 1.0)
-    i = min(int(fx), nx - 2)
-    j = min(int(fy), ny - 2)
+    i = np.uint64(min(fx, nx - 2.0))    # fx, fy >= 0 after the clamp: unsigned, no wrap-around tests
+    j = np.uint64(min(fy, ny - 2.0))
+    i1 = i + np.uint64(1)
+    j1 = j + np.uint64(1)
     tx = fx - i
     ty = fy - j
-    gx = ((1 - tx) * (1 - ty) * slope[j, i, 0] + tx * (1 - ty) * slope[j, i + 1, 0]
-          + (1 - tx) * ty * slope[j + 1, i, 0] + tx * ty * slope[j + 1, i + 1, 0])
-    gy = ((1 - tx) * (1 - ty) * slope[j, i, 1] + tx * (1 - ty) * slope[j, i + 1, 1]
-          + (1 - tx) * ty * slope[j + 1, i, 1] + tx * ty * slope[j + 1, i + 1, 1])
+    gx = ((1 - tx) * (1 - ty) * slope[j, i, 0] + tx * (1 - ty) * slope[j, i1, 0]
+          + (1 - tx) * ty * slope[j1, i, 0] + tx * ty * slope[j1, i1, 0])
+    gy = ((1 - tx) * (1 - ty) * slope[j, i, 1] + tx * (1 - ty) * slope[j, i1, 1]
+          + (1 - tx) * ty * slope[j1, i, 1] + tx * ty * slope[j1, i1, 1])
     return gx, gy
 
 
@@ -64,9 +66,10 @@ def _classify(x, y, ux, uy, h, valid_cell, x0, y0, dx, dy, nx, ny, edge, axis, o
 
 @_inline
 def _w2(f):
+    """Base node (unsigned: f >= 1.5 inside the local box), weights and derivatives of the quadratic B-spline."""
     b = math.floor(f - 0.5)
     d = f - b
-    return (int(b), (0.5 * (1.5 - d) ** 2, 0.75 - (d - 1.0) ** 2, 0.5 * (d - 0.5) ** 2),
+    return (np.uint64(b), (0.5 * (1.5 - d) ** 2, 0.75 - (d - 1.0) ** 2, 0.5 * (d - 0.5) ** 2),
             (-(1.5 - d), -2.0 * (d - 1.0), d - 0.5))
 
 
@@ -74,36 +77,38 @@ def _w2(f):
 @numba.njit(cache=True, nogil=True, fastmath=FASTMATH)   # a call per cell change (numba cannot inline 31 args)
 def _flush_o1(grid, j, i, idx, idy, m00, m10, m01, m11, u00, u10, u01, u11, v00, v10, v01, v11, o00, o10, o01, o11,
               a00, a10, a01, a11, sxx_0, sxx_1, sxy_0, sxy_1, sxy0_, sxy1_, syy_0, syy_1):
-    """Add one cell's accumulated run into its four nodes (see :func:`p2g_o1`)."""
+    """Add one cell's accumulated run into its four nodes (see :func:`p2g_o1`); ``j, i`` unsigned."""
+    j1 = j + np.uint64(1)
+    i1 = i + np.uint64(1)
     grid[j, i, 0] += m00
-    grid[j, i + 1, 0] += m10
-    grid[j + 1, i, 0] += m01
-    grid[j + 1, i + 1, 0] += m11
+    grid[j, i1, 0] += m10
+    grid[j1, i, 0] += m01
+    grid[j1, i1, 0] += m11
     grid[j, i, 1] += u00
-    grid[j, i + 1, 1] += u10
-    grid[j + 1, i, 1] += u01
-    grid[j + 1, i + 1, 1] += u11
+    grid[j, i1, 1] += u10
+    grid[j1, i, 1] += u01
+    grid[j1, i1, 1] += u11
     grid[j, i, 2] += v00
-    grid[j, i + 1, 2] += v10
-    grid[j + 1, i, 2] += v01
-    grid[j + 1, i + 1, 2] += v11
+    grid[j, i1, 2] += v10
+    grid[j1, i, 2] += v01
+    grid[j1, i1, 2] += v11
     # f = -Σ A σ·∇w with ∂w/∂x = ∓(1-ty | ty)/dx, ∂w/∂y = ∓(1-tx | tx)/dy at the four corners
     grid[j, i, 3] += sxx_0 * idx + sxy_0 * idy
-    grid[j, i + 1, 3] += -sxx_0 * idx + sxy_1 * idy
-    grid[j + 1, i, 3] += sxx_1 * idx - sxy_0 * idy
-    grid[j + 1, i + 1, 3] += -sxx_1 * idx - sxy_1 * idy
+    grid[j, i1, 3] += -sxx_0 * idx + sxy_1 * idy
+    grid[j1, i, 3] += sxx_1 * idx - sxy_0 * idy
+    grid[j1, i1, 3] += -sxx_1 * idx - sxy_1 * idy
     grid[j, i, 4] += sxy0_ * idx + syy_0 * idy
-    grid[j, i + 1, 4] += -sxy0_ * idx + syy_1 * idy
-    grid[j + 1, i, 4] += sxy1_ * idx - syy_0 * idy
-    grid[j + 1, i + 1, 4] += -sxy1_ * idx - syy_1 * idy
+    grid[j, i1, 4] += -sxy0_ * idx + syy_1 * idy
+    grid[j1, i, 4] += sxy1_ * idx - syy_0 * idy
+    grid[j1, i1, 4] += -sxy1_ * idx - syy_1 * idy
     grid[j, i, 5] += o00
-    grid[j, i + 1, 5] += o10
-    grid[j + 1, i, 5] += o01
-    grid[j + 1, i + 1, 5] += o11
+    grid[j, i1, 5] += o10
+    grid[j1, i, 5] += o01
+    grid[j1, i1, 5] += o11
     grid[j, i, 6] += a00
-    grid[j, i + 1, 6] += a10
-    grid[j + 1, i, 6] += a01
-    grid[j + 1, i + 1, 6] += a11
+    grid[j, i1, 6] += a10
+    grid[j1, i, 6] += a01
+    grid[j1, i1, 6] += a11
 
 
 @_jit
@@ -119,8 +124,9 @@ def p2g_o1(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy, grid):
     idx = 1.0 / dx
     idy = 1.0 / dy
     n = pos.shape[0]
-    ci = -1
-    cj = -1
+    ci = np.uint64(0)       # unsigned cell indices (no wrap-around tests, see g2p_o1)
+    cj = np.uint64(0)
+    have = False
     m00 = m10 = m01 = m11 = u00 = u10 = u01 = u11 = v00 = v10 = v01 = v11 = 0.0
     o00 = o10 = o01 = o11 = a00 = a10 = a01 = a11 = 0.0
     sxx_0 = sxx_1 = sxy_0 = sxy_1 = sxy0_ = sxy1_ = syy_0 = syy_1 = 0.0
@@ -128,10 +134,10 @@ def p2g_o1(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy, grid):
     for p in range(n):
         fx = (pos[p, 0] - gx0) * idx
         fy = (pos[p, 1] - gy0) * idy
-        bi = int(math.floor(fx))
-        bj = int(math.floor(fy))
-        if bi != ci or bj != cj:
-            if ci != -1 or cj != -1:
+        bi = np.uint64(fx)      # fx, fy >= 0: the particles lie inside the local box
+        bj = np.uint64(fy)
+        if bi != ci or bj != cj or not have:
+            if have:
                 _flush_o1(grid, cj, ci, idx, idy, m00, m10, m01, m11, u00, u10, u01, u11, v00, v10, v01, v11,
                           o00, o10, o01, o11, a00, a10, a01, a11, sxx_0, sxx_1, sxy_0, sxy_1, sxy0_, sxy1_, syy_0,
                           syy_1)
@@ -140,6 +146,7 @@ def p2g_o1(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy, grid):
             sxx_0 = sxx_1 = sxy_0 = sxy_1 = sxy0_ = sxy1_ = syy_0 = syy_1 = 0.0
             ci = bi
             cj = bj
+            have = True
             runs += 1
         tx = fx - bi
         ty = fy - bj
@@ -183,7 +190,7 @@ def p2g_o1(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy, grid):
         sxy1_ += sxy * ty
         syy_0 += syy * (1.0 - tx)
         syy_1 += syy * tx
-    if n:
+    if have:
         _flush_o1(grid, cj, ci, idx, idy, m00, m10, m01, m11, u00, u10, u01, u11, v00, v10, v01, v11,
                   o00, o10, o01, o11, a00, a10, a01, a11, sxx_0, sxx_1, sxy_0, sxy_1, sxy0_, sxy1_, syy_0, syy_1)
     return runs
@@ -205,9 +212,9 @@ def p2g_o2(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy, grid):
         syy = a * stress[p, 1]
         sxy = a * stress[p, 2]
         for aa in range(3):
-            j = bj + aa
+            j = bj + np.uint64(aa)
             for bb in range(3):
-                i = bi + bb
+                i = bi + np.uint64(bb)
                 w = wy[aa] * wx[bb]
                 gwx = wy[aa] * dwx[bb] * idx
                 gwy = dwy[aa] * wx[bb] * idy
@@ -311,6 +318,10 @@ def _finish(p, ux, uy, gox, goy, slx, sly, l00, l01, l10, l11, x, y, gnx, gny, v
 def g2p_o1(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0, dx, dy, j0, i0, dt, flip, rho, g,
            k_earth, k_act, k_pass, account, valid_cell, flags, cells, hist, x0, y0, nx, ny, edge, g_wave, axis, own_lo, own_hi):
     idx = 1.0 / dx
+    # unsigned indices: numba then emits no negative-index wrap-around test per array access (-7 % here)
+    U1 = np.uint64(1)
+    j0u = np.uint64(j0)
+    i0u = np.uint64(i0)
     idy = 1.0 / dy
     half_rg = 0.5 * rho * g
     X0 = gx0 - i0 * dx
@@ -325,37 +336,41 @@ def g2p_o1(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0,
     for p in range(pos.shape[0]):
         fx = (pos[p, 0] - gx0) * idx
         fy = (pos[p, 1] - gy0) * idy
-        bi = int(math.floor(fx))
-        bj = int(math.floor(fy))
+        bi = np.uint64(fx)          # fx, fy >= 0: the particles lie inside the local box
+        bj = np.uint64(fy)
+        bi1 = bi + U1
+        bj1 = bj + U1
         tx = fx - bi
         ty = fy - bj
         w00 = (1.0 - tx) * (1.0 - ty)
         w10 = tx * (1.0 - ty)
         w01 = (1.0 - tx) * ty
         w11 = tx * ty
-        vpx = w00 * nodes[bj, bi, 0] + w10 * nodes[bj, bi + 1, 0] + w01 * nodes[bj + 1, bi, 0] + w11 * nodes[bj + 1, bi + 1, 0]
-        vpy = w00 * nodes[bj, bi, 1] + w10 * nodes[bj, bi + 1, 1] + w01 * nodes[bj + 1, bi, 1] + w11 * nodes[bj + 1, bi + 1, 1]
-        dvx = w00 * nodes[bj, bi, 2] + w10 * nodes[bj, bi + 1, 2] + w01 * nodes[bj + 1, bi, 2] + w11 * nodes[bj + 1, bi + 1, 2]
-        dvy = w00 * nodes[bj, bi, 3] + w10 * nodes[bj, bi + 1, 3] + w01 * nodes[bj + 1, bi, 3] + w11 * nodes[bj + 1, bi + 1, 3]
+        vpx = w00 * nodes[bj, bi, 0] + w10 * nodes[bj, bi1, 0] + w01 * nodes[bj1, bi, 0] + w11 * nodes[bj1, bi1, 0]
+        vpy = w00 * nodes[bj, bi, 1] + w10 * nodes[bj, bi1, 1] + w01 * nodes[bj1, bi, 1] + w11 * nodes[bj1, bi1, 1]
+        dvx = w00 * nodes[bj, bi, 2] + w10 * nodes[bj, bi1, 2] + w01 * nodes[bj1, bi, 2] + w11 * nodes[bj1, bi1, 2]
+        dvy = w00 * nodes[bj, bi, 3] + w10 * nodes[bj, bi1, 3] + w01 * nodes[bj1, bi, 3] + w11 * nodes[bj1, bi1, 3]
         # velocity gradient: the tent derivatives along each axis, weighted by the other axis
-        l00 = ((1.0 - ty) * (nodes[bj, bi + 1, 0] - nodes[bj, bi, 0])
-               + ty * (nodes[bj + 1, bi + 1, 0] - nodes[bj + 1, bi, 0])) * idx
-        l01 = ((1.0 - tx) * (nodes[bj + 1, bi, 0] - nodes[bj, bi, 0])
-               + tx * (nodes[bj + 1, bi + 1, 0] - nodes[bj, bi + 1, 0])) * idy
-        l10 = ((1.0 - ty) * (nodes[bj, bi + 1, 1] - nodes[bj, bi, 1])
-               + ty * (nodes[bj + 1, bi + 1, 1] - nodes[bj + 1, bi, 1])) * idx
-        l11 = ((1.0 - tx) * (nodes[bj + 1, bi, 1] - nodes[bj, bi, 1])
-               + tx * (nodes[bj + 1, bi + 1, 1] - nodes[bj, bi + 1, 1])) * idy
-        J0 = j0 + bj
-        I0 = i0 + bi
+        l00 = ((1.0 - ty) * (nodes[bj, bi1, 0] - nodes[bj, bi, 0])
+               + ty * (nodes[bj1, bi1, 0] - nodes[bj1, bi, 0])) * idx
+        l01 = ((1.0 - tx) * (nodes[bj1, bi, 0] - nodes[bj, bi, 0])
+               + tx * (nodes[bj1, bi1, 0] - nodes[bj, bi1, 0])) * idy
+        l10 = ((1.0 - ty) * (nodes[bj, bi1, 1] - nodes[bj, bi, 1])
+               + ty * (nodes[bj1, bi1, 1] - nodes[bj1, bi, 1])) * idx
+        l11 = ((1.0 - tx) * (nodes[bj1, bi, 1] - nodes[bj, bi, 1])
+               + tx * (nodes[bj1, bi1, 1] - nodes[bj, bi1, 1])) * idy
+        J0 = j0u + bj
+        I0 = i0u + bi
+        J01 = J0 + U1
+        I01 = I0 + U1
         sx00 = slope[J0, I0, 0]
-        sx10 = slope[J0, I0 + 1, 0]
-        sx01 = slope[J0 + 1, I0, 0]
-        sx11 = slope[J0 + 1, I0 + 1, 0]
+        sx10 = slope[J0, I01, 0]
+        sx01 = slope[J01, I0, 0]
+        sx11 = slope[J01, I01, 0]
         sy00 = slope[J0, I0, 1]
-        sy10 = slope[J0, I0 + 1, 1]
-        sy01 = slope[J0 + 1, I0, 1]
-        sy11 = slope[J0 + 1, I0 + 1, 1]
+        sy10 = slope[J0, I01, 1]
+        sy01 = slope[J01, I0, 1]
+        sy11 = slope[J01, I01, 1]
         # with the linear basis the stencil value is the bilinear terrain gradient at the particle
         slx = w00 * sx00 + w10 * sx10 + w01 * sx01 + w11 * sx11
         sly = w00 * sy00 + w10 * sy10 + w01 * sy01 + w11 * sy11
@@ -368,7 +383,7 @@ def g2p_o1(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0,
         # terrain gradient at the new position: the same cell's corners when it stayed in its cell
         nfx = (x - gx0) * idx
         nfy = (y - gy0) * idy
-        if math.floor(nfx) == bi and math.floor(nfy) == bj:
+        if math.floor(nfx) == np.int64(bi) and math.floor(nfy) == np.int64(bj):
             ntx = nfx - bi
             nty = nfy - bj
             gnx = (1.0 - nty) * ((1.0 - ntx) * sx00 + ntx * sx10) + nty * ((1.0 - ntx) * sx01 + ntx * sx11)
@@ -412,6 +427,9 @@ def g2p_o1(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0,
 def g2p_o2(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0, dx, dy, j0, i0, dt, flip, rho, g,
            k_earth, k_act, k_pass, account, valid_cell, flags, cells, hist, x0, y0, nx, ny, edge, g_wave, axis, own_lo, own_hi):
     idx = 1.0 / dx
+    U1 = np.uint64(1)      # unsigned indices, see g2p_o1
+    j0u = np.uint64(j0)
+    i0u = np.uint64(i0)
     idy = 1.0 / dy
     half_rg = 0.5 * rho * g
     X0 = gx0 - i0 * dx
@@ -432,9 +450,9 @@ def g2p_o2(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0,
         l00 = l01 = l10 = l11 = 0.0
         slx = sly = 0.0
         for aa in range(3):
-            j = bj + aa
+            j = bj + np.uint64(aa)
             for bb in range(3):
-                i = bi + bb
+                i = bi + np.uint64(bb)
                 w = wy[aa] * wx[bb]
                 gwx = wy[aa] * dwx[bb] * idx
                 gwy = dwy[aa] * wx[bb] * idy
@@ -448,23 +466,25 @@ def g2p_o2(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0,
                 l01 += vx * gwy
                 l10 += vy * gwx
                 l11 += vy * gwy
-                slx += w * slope[j0 + j, i0 + i, 0]
-                sly += w * slope[j0 + j, i0 + i, 1]
+                slx += w * slope[j0u + j, i0u + i, 0]
+                sly += w * slope[j0u + j, i0u + i, 1]
         # bilinear terrain gradient at the old position (its DTM cell lies inside the 3 x 3 stencil)
-        ci = int(math.floor(fx))
-        cj = int(math.floor(fy))
+        ci = np.uint64(fx)
+        cj = np.uint64(fy)
         tx = fx - ci
         ty = fy - cj
-        J0 = j0 + cj
-        I0 = i0 + ci
+        J0 = j0u + cj
+        I0 = i0u + ci
+        J01 = J0 + U1
+        I01 = I0 + U1
         sx00 = slope[J0, I0, 0]
-        sx10 = slope[J0, I0 + 1, 0]
-        sx01 = slope[J0 + 1, I0, 0]
-        sx11 = slope[J0 + 1, I0 + 1, 0]
+        sx10 = slope[J0, I01, 0]
+        sx01 = slope[J01, I0, 0]
+        sx11 = slope[J01, I01, 0]
         sy00 = slope[J0, I0, 1]
-        sy10 = slope[J0, I0 + 1, 1]
-        sy01 = slope[J0 + 1, I0, 1]
-        sy11 = slope[J0 + 1, I0 + 1, 1]
+        sy10 = slope[J0, I01, 1]
+        sy01 = slope[J01, I0, 1]
+        sy11 = slope[J01, I01, 1]
         gox = (1.0 - ty) * ((1.0 - tx) * sx00 + tx * sx10) + ty * ((1.0 - tx) * sx01 + tx * sx11)
         goy = (1.0 - ty) * ((1.0 - tx) * sy00 + tx * sy10) + ty * ((1.0 - tx) * sy01 + tx * sy11)
         ux = flip * (vel[p, 0] + dvx) + (1.0 - flip) * vpx
@@ -475,7 +495,7 @@ def g2p_o2(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0,
         pos[p, 1] = y
         nfx = (x - gx0) * idx
         nfy = (y - gy0) * idy
-        if math.floor(nfx) == ci and math.floor(nfy) == cj:
+        if math.floor(nfx) == np.int64(ci) and math.floor(nfy) == np.int64(cj):
             ntx = nfx - ci
             nty = nfy - cj
             gnx = (1.0 - nty) * ((1.0 - ntx) * sx00 + ntx * sx10) + nty * ((1.0 - ntx) * sx01 + ntx * sx11)
