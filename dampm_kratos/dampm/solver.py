@@ -239,15 +239,16 @@ class Solver:
         self.recuts += 1
         if cells is None:
             cells = self._axis_cells(axis, slice(None))
-        owner = dec.owner_of(cells)
-        out = np.flatnonzero(owner != dec.rank)
-        self._migrate(out, owner[out])
+        own_lo, own_hi = dec.own_limits()
+        out = np.flatnonzero((cells < own_lo) | (cells >= own_hi))
+        self._migrate(out, dec.owner_of(cells[out]))
 
     @staticmethod
     def _imbalance(hist, cuts):
         """Largest strip count over the mean for the cuts ``cuts`` (offsets into ``hist``)."""
         c = np.concatenate([[0], np.cumsum(hist)])
-        counts = c[np.clip(cuts[1:], 0, len(hist))] - c[np.clip(cuts[:-1], 0, len(hist))]
+        idx = np.minimum(np.maximum(cuts, 0), len(hist))
+        counts = c[idx[1:]] - c[idx[:-1]]
         mean = counts.sum() / len(counts)
         return float(counts.max() / mean) if mean > 0 else 1.0
 
@@ -264,11 +265,18 @@ class Solver:
         """Send the particles ``out`` to the ranks ``dest`` and take in the arrivals (collective).
 
         The arrivals' cells are not known until the next G2P (which is the next use of them)."""
+        away = dest != self.dec.rank
+        if not away.all():
+            out, dest = out[away], dest[away]
         send = [None] * self.dec.size
-        for r in np.unique(dest):
-            send[int(r)] = self._store.take(out[dest == r])
+        if len(out):
+            for r in range(self.dec.size):
+                if r != self.dec.rank:
+                    idx = out[dest == r]
+                    if len(idx):
+                        send[r] = self._store.take(idx)
         got = self.dec.migrate(send)
-        self._store.remove(out)
+        self._store.remove(out, distinct_sorted=True)
         for d in got:
             self._store.append(d)
         self._leaving = 0
@@ -339,7 +347,7 @@ class Solver:
         self._cells_axis = self.dec.axis
         self._peaks(grid, nodes, box)
         if st[_ST["gone"]] and not st[_ST["nonfinite"]]:
-            self._store.remove(np.flatnonzero(flags == mpm.FLAG_GONE))
+            self._store.remove(np.flatnonzero(flags == mpm.FLAG_GONE), distinct_sorted=True)
         return self._row(st, hist)
 
     def _peaks(self, grid, nodes, box):

@@ -59,9 +59,14 @@ class ParticleStore:
         """Copies of the rows ``index`` of every schema field."""
         return {k: a[index] for k, a in self._a.items()}
 
-    def remove(self, index):
-        """Delete the rows ``index`` (distinct indices below ``n``); their places are filled from the end."""
-        index = np.unique(np.asarray(index, dtype=np.int64))
+    def remove(self, index, distinct_sorted=False):
+        """Delete the rows ``index`` (indices below ``n``); their places are filled from the end.
+
+        ``distinct_sorted``: the caller guarantees increasing distinct indices (``np.flatnonzero``).
+        """
+        index = np.asarray(index, dtype=np.int64)
+        if not distinct_sorted:
+            index = np.unique(index)
         k = len(index)
         if not k:
             return
