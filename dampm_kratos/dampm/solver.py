@@ -35,6 +35,11 @@ _ST = {name: k for k, name in enumerate(mpm.STATS)}
 
 #: smallest strip width in cells (halos reach only the next strip)
 MIN_STRIP = 2 * HALO + 1
+#: cells a particle may stray beyond its rank's strip before it must migrate, per shape-function order:
+#: its stencil must stay inside the local box (strip ± HALO nodes). Linear: nodes c, c+1, so one cell of
+#: slack; a migration then takes every particle outside the strip, and the next is due only when one has
+#: moved a cell past the bound (every 2–3 steps instead of every step). Quadratic: nodes c-1 .. c+2, none.
+SLACK = {1: 1, 2: 0}
 #: steps between choices of the strip axis (the balance is checked every step)
 REBALANCE_EVERY = 10
 #: the strips are recut when the fullest holds more than this times the mean count
@@ -230,10 +235,11 @@ class Solver:
         if valid:
             dec.set_bounds(axis, cur)
             if self._leaving:
-                out = np.flatnonzero(self._store.extra("flags") == mpm.FLAG_LEAVING)
-                dest = dec.owner_of(self._axis_cells(axis, out))
-                stay = dest == dec.rank          # (the bounds did not move: none, but be safe)
-                self._migrate(out[~stay], dest[~stay])
+                # some particle went beyond the slack: every particle outside the strip migrates now
+                cells = self._axis_cells(axis, slice(None))
+                own_lo, own_hi = dec.own_limits()
+                out = np.flatnonzero((cells < own_lo) | (cells >= own_hi))
+                self._migrate(out, dec.owner_of(cells[out]))
             return
         dec.set_bounds(axis, strip_bounds(h, lo, hi, dec.size, MIN_STRIP))
         self.recuts += 1
@@ -334,6 +340,8 @@ class Solver:
                         curvature=ph.curvature)
         self.dec.ghost_fill(nodes, box)
         own_lo, own_hi = self.dec.own_limits()
+        slack = SLACK[ph.order]          # G2P flags only the particles beyond the slack (see SLACK)
+        own_lo, own_hi = own_lo - slack, own_hi + slack
         flags = self._store.extra("flags")
         hist = np.zeros((t.nx if self.dec.axis == 0 else t.ny) if self.dec.size > 1 else 1, dtype=np.int64)
         st = mpm.g2p_accounted(pos, vel, p["mass"], p["volume"], p["area"], p["height"], p["stress"], tf.slope,
