@@ -151,7 +151,7 @@ class Solver:
         self._store = ParticleStore(particles, extra={"flags": np.uint8, "cell": np.int64})
         self._cells_axis = None  # strip axis of the cells G2P wrote (None: not valid for these particles)
         self._ext = None        # global CFL speed, extent and count, from the last step's reductions
-        self._leaving = 0       # particles flagged as having left their strip, over all ranks
+        self._leaving = 0       # particles flagged as beyond their strip's slack, over all ranks
         self._hist, self._hist_axis = None, None
 
     def _initial_stress(self):
@@ -195,8 +195,9 @@ class Solver:
         The global histogram of particles per cell along the strip axis comes with the previous step's
         reductions (G2P counts it). Every step, the strips are recut when the fullest holds more than
         ``IMBALANCE`` times the mean (and the best cut differs); then every particle goes to the owner
-        of its cell. Else only the outer bounds follow the active box, and only the particles that the
-        last G2P flagged as having crossed a bound migrate (when there are any on some rank). The axis
+        of its cell. Else only the outer bounds follow the active box, and the particles migrate only when
+        the last G2P flagged one, on some rank, as having gone more than ``SLACK`` cells beyond its strip;
+        then every particle outside its strip goes to the owner of its cell. The axis
         is reconsidered every ``REBALANCE_EVERY`` steps. Every decision uses global values only, so all
         ranks take the same branch (the exchanges are collective).
         """
