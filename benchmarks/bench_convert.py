@@ -36,17 +36,17 @@ same bytes. Writes ``benchmarks/results/convert.json`` and the section "Algorith
 from __future__ import annotations
 
 import argparse
-import datetime
 import hashlib
 import json
 import os
-import platform
 import shlex
 import statistics
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+from _common import machine_info  # noqa: E402 (the scripts run from this folder)
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
@@ -152,35 +152,6 @@ def worker(args) -> None:
 # ----------------------------------------------------------------------------------------------------
 # driver
 # ----------------------------------------------------------------------------------------------------
-
-def machine_info() -> dict:
-    import h5py
-    import numba
-    import numpy
-    model = "unknown"
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    mem = None
-    try:
-        for line in open("/proc/meminfo"):
-            if line.startswith("MemTotal:"):
-                mem = int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    try:
-        virt = "hypervisor" in open("/proc/cpuinfo").read().split("flags", 2)[1].split("\n", 1)[0]
-    except (OSError, IndexError):
-        virt = None
-    return {"cpu_model": model, "logical_cpus": os.cpu_count(), "mem_total_bytes": mem, "hypervisor": virt,
-            "kernel": platform.release(), "python": platform.python_version(), "numpy": numpy.__version__,
-            "numba": numba.__version__, "h5py": h5py.__version__, "hdf5": h5py.version.hdf5_version,
-            "date": datetime.datetime.now().astimezone().isoformat(timespec="seconds")}
-
 
 def _mpiexec() -> list[str]:
     env = os.environ.get("MPIEXEC")

@@ -28,16 +28,16 @@ Writes ``benchmarks/results/kratos.json`` and the section "KRATOS decks and runs
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
-import platform
 import shutil
 import statistics
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+import _common  # noqa: E402 (the scripts run from this folder)
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
@@ -149,20 +149,8 @@ def kratos_case(n: int, steps: int, folder: Path, cpu) -> dict:
 # --- driver ----------------------------------------------------------------------------------------
 
 def machine_info() -> dict:
-    import numpy
-    model = "unknown"
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
     from dampm_kratos.kratos.compat import versions
-    return {"cpu_model": model, "logical_cpus": os.cpu_count(), "kernel": platform.release(),
-            "python": platform.python_version(), "numpy": numpy.__version__, "kratos": versions(),
-            "load_average_at_start": os.getloadavg(),
-            "date": datetime.datetime.now().astimezone().isoformat(timespec="seconds")}
+    return _common.machine_info(kratos=versions(), load_average_at_start=os.getloadavg())
 
 
 def spawn(args, cpu):

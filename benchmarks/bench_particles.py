@@ -42,15 +42,15 @@ section "Algorithm 1 (particles)" of ``benchmarks/RESULTS.md``.
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+from _common import machine_info  # noqa: E402 (the scripts run from this folder)
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
@@ -189,41 +189,6 @@ def worker(n: int, shm_dir: Path, disk_dir: Path, cpu: int | None, warm_pass: bo
 # ----------------------------------------------------------------------------------------------------
 # driver
 # ----------------------------------------------------------------------------------------------------
-
-def machine_info() -> dict:
-    import h5py
-    import numba
-    import numpy
-    model = "unknown"
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    mem = None
-    try:
-        for line in open("/proc/meminfo"):
-            if line.startswith("MemTotal:"):
-                mem = int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    thp = None
-    try:
-        thp = Path("/sys/kernel/mm/transparent_hugepage/enabled").read_text().strip()
-    except OSError:
-        pass
-    virt = None
-    try:
-        virt = "hypervisor" in open("/proc/cpuinfo").read().split("flags", 2)[1].split("\n", 1)[0]
-    except (OSError, IndexError):
-        pass
-    return {"cpu_model": model, "logical_cpus": os.cpu_count(), "mem_total_bytes": mem, "hypervisor": virt,
-            "kernel": platform.release(), "python": platform.python_version(), "numpy": numpy.__version__,
-            "numba": numba.__version__, "h5py": h5py.__version__, "hdf5": h5py.version.hdf5_version,
-            "transparent_hugepage": thp, "date": datetime.datetime.now().astimezone().isoformat(timespec="seconds")}
-
 
 _PROBE = r"""
 import sys, time, numpy as np

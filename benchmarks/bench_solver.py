@@ -24,8 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
-import re
 import resource
 import subprocess
 import sys
@@ -138,20 +136,14 @@ def main():
     for bbox in ("", crop):
         dtm.append(best[bbox])
         print(f"DTM {best[bbox]['dtm']}: {best[bbox]['ms_per_step']:.2f} ms/step (best of {a.repeat})", flush=True)
-    out = {"machine": {"cpu": _cpu(), "python": platform.python_version(), "date": time.strftime("%Y-%m-%dT%H:%M:%S%z")},
+    from _common import machine_info
+    out = {"machine": machine_info(),
            "runs": results, "dtm_size": dtm}
     (HERE / "results").mkdir(exist_ok=True)
     name = "solver_quick.json" if a.quick else "solver.json"
     (HERE / "results" / name).write_text(json.dumps(out, indent=1))
     if not a.quick:
         _results_md(out)
-
-
-def _cpu():
-    try:
-        return re.search(r"model name\s*:\s*(.*)", Path("/proc/cpuinfo").read_text()).group(1)
-    except Exception:
-        return platform.processor()
 
 
 def _results_md(out):
@@ -162,7 +154,7 @@ def _results_md(out):
              "particles; the same states, no outflow yet), one thread per rank; each configuration 3 fresh "
              "processes interleaved with the other rank count, the fastest shown (median in brackets: this "
              "shared VM is noisy). "
-             f"Machine: {out['machine']['cpu']}, 2 cores; {out['machine']['date']}. "
+             f"Machine: {out['machine'].get('cpu_model', out['machine'].get('cpu'))}, 2 cores; {out['machine']['date']}. "
              "Reproduce: `.venv/bin/python benchmarks/bench_solver.py`.", "",
              "| N | shape | ranks | particle-steps/s | ms/step (median) | speed-up (of medians) | bytes/particle (peak RSS) |",
              "|---:|---|---:|---:|---:|---:|---:|"]
