@@ -134,7 +134,6 @@ class Solver:
         self.box = None
         self._axis_step = None
         self._hist, self._hist_axis = None, None   # global particles per cell along the strip axis
-        self.recuts = 0
         # gravity-wave speed sqrt(K g h): the CFL condition uses the largest earth-pressure coefficient
         self._g_wave = physics.g * max(1.0, physics.k_earth, physics.k_pass)
         if initial_stress:
@@ -235,20 +234,19 @@ class Solver:
             valid = np.array_equal(new, cur)
         if valid:
             dec.set_bounds(axis, cur)
-            if self._leaving:
-                # some particle went beyond the slack: every particle outside the strip migrates now
-                cells = self._axis_cells(axis, slice(None))
-                own_lo, own_hi = dec.own_limits()
-                out = np.flatnonzero((cells < own_lo) | (cells >= own_hi))
-                self._migrate(out, dec.owner_of(cells[out]))
+            if self._leaving:   # some particle went beyond the slack
+                self._migrate_outside(axis, cells)
             return
         dec.set_bounds(axis, strip_bounds(h, lo, hi, dec.size, MIN_STRIP))
-        self.recuts += 1
+        self._migrate_outside(axis, cells)
+
+    def _migrate_outside(self, axis, cells=None):
+        """Every particle whose cell lies outside this rank's strip goes to its owner (collective)."""
         if cells is None:
             cells = self._axis_cells(axis, slice(None))
-        own_lo, own_hi = dec.own_limits()
+        own_lo, own_hi = self.dec.own_limits()
         out = np.flatnonzero((cells < own_lo) | (cells >= own_hi))
-        self._migrate(out, dec.owner_of(cells[out]))
+        self._migrate(out, self.dec.owner_of(cells[out]))
 
     @staticmethod
     def _imbalance(hist, cuts):
@@ -269,19 +267,15 @@ class Solver:
         return np.floor((x - (t.x0, t.y0)[axis]) * (1.0 / (t.dx, t.dy)[axis])).astype(np.int64)
 
     def _migrate(self, out, dest):
-        """Send the particles ``out`` to the ranks ``dest`` and take in the arrivals (collective).
+        """Send the particles ``out`` to the ranks ``dest`` (never this one) and take in the arrivals
+        (collective).
 
         The arrivals' cells are not known until the next G2P (which is the next use of them)."""
-        away = dest != self.dec.rank
-        if not away.all():
-            out, dest = out[away], dest[away]
         send = [None] * self.dec.size
-        if len(out):
-            for r in range(self.dec.size):
-                if r != self.dec.rank:
-                    idx = out[dest == r]
-                    if len(idx):
-                        send[r] = self._store.take(idx)
+        for r in range(self.dec.size):
+            idx = out[dest == r]
+            if len(idx):
+                send[r] = self._store.take(idx)
         got = self.dec.migrate(send)
         self._store.remove(out, distinct_sorted=True)
         for d in got:

@@ -32,7 +32,7 @@ from .basal import BINGHAM, COULOMB, FRICTIONLESS, H_DRY, HERSCHEL_BULKLEY, VOEL
 from .interp import bilinear_reference, numba
 
 __all__ = ["GRID_FIELDS", "NODE_FIELDS", "STATS", "FLAG_KEEP", "FLAG_GONE", "FLAG_NONFINITE", "FLAG_LEAVING",
-           "p2g", "grid_update", "g2p", "g2p_accounted", "update_peaks", "column_stats", "outside", "stress_reference",
+           "p2g", "grid_update", "g2p", "g2p_accounted", "update_peaks", "column_stats", "stress_reference",
            "FRICTIONLESS", "COULOMB", "VOELLMY", "BINGHAM", "HERSCHEL_BULKLEY", "H_DRY"]
 
 #: P2G accumulators, the last axis of the grid block ``grid[..., k]`` (one cache line per node):
@@ -463,10 +463,3 @@ def column_stats(pos, vel, mass, height, g):
     if _c is None:
         return column_stats_reference(pos, vel, mass, height, g)
     return _c.column_stats(pos, vel, mass, height, float(g))
-
-
-def outside(pos, x0, y0, dx, dy, nx, ny, edge, valid_cell, keep):
-    """Compiled :func:`outside_reference`."""
-    if _c is None:
-        return outside_reference(pos, x0, y0, dx, dy, nx, ny, edge, valid_cell, keep)
-    return _c.outside(pos, float(x0), float(y0), float(dx), float(dy), int(nx), int(ny), int(edge), valid_cell, keep)

@@ -557,7 +557,7 @@ def update_peaks(grid, nodes, thickness, speed, pressure, arrival, j0, i0, cell_
                     arrival[J, I] = time
 
 
-# --- reductions without a G2P (first step, restart) and the outflow test ----------------------------------
+# --- reductions without a G2P (first step, restart) ----------------------------------
 @numba.njit(cache=True, nogil=True)
 def column_stats(pos, vel, mass, height, g):
     out = np.zeros(11)
@@ -589,24 +589,3 @@ def column_stats(pos, vel, mass, height, g):
         out[9] = min(out[9], y)
         out[10] = max(out[10], y)
     return out
-
-
-@numba.njit(cache=True, nogil=True)
-def outside(pos, x0, y0, dx, dy, nx, ny, edge, valid_cell, keep):
-    gone = 0
-    bad = 0
-    for p in range(pos.shape[0]):
-        fx = (pos[p, 0] - x0) * (1.0 / dx)
-        fy = (pos[p, 1] - y0) * (1.0 / dy)
-        ok = False
-        if not (math.isfinite(fx) and math.isfinite(fy)):
-            bad += 1
-        else:
-            ci = math.floor(fx)
-            cj = math.floor(fy)
-            if ci >= edge and ci <= nx - 2 - edge and cj >= edge and cj <= ny - 2 - edge:
-                ok = valid_cell[int(cj), int(ci)]
-        keep[p] = ok
-        if not ok:
-            gone += 1
-    return gone, bad
