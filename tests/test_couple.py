@@ -295,6 +295,34 @@ def test_a_flow_passes_through_omega3d_without_artefacts(tmp_path):
     assert res["thickness_l1"] < 0.12, res["thickness_l1"]
 
 
+#: the sliding wall's coupled variant at a resolution where the force is resolved (cases/couple_convergence at
+#: full resolution: 2 989 columns, 0.5 m cells): 1 000 columns, 3D points 0.3 m apart, 0.75 m cells, a 3 m grid
+MEDIUM = ["particles.n=1000", "convert.spacing_z=0.3", "kratos.cell=0.75", "kratos.check_laws=false",
+          "outputs.png=false", "time.end=4.5", "kratos.grid_height=3"]
+
+
+@pytest.mark.slow
+def test_interval_convergence_of_the_force_over_the_event(tmp_path):
+    """Issue 11: the barrier's filtered peak force and horizontal impulse over the whole event change by at
+    most 5 % between Δt_c and Δt_c / 2 (0.1 s and 0.05 s; measured 0.9 % and 0.1 %), with every exchange
+    balanced; the 3D phase holds most of the event (the peak inside it, the mass through the wall)."""
+    from dampm_kratos.couple import Couple
+    res = {}
+    for iv in (0.1, 0.05):
+        case = ChainCase.load(CASE, MEDIUM + [f"couple.interval={iv}"])
+        s = Couple(case, tmp_path / f"iv{iv}").run()["couple"]
+        assert s["status"] == "finished" and s["mass_balance_error_max"] < 1e-13
+        assert s["intervals"] >= round((4.5 - s["first_exchange"]) / iv) - 1
+        f = s["force"]
+        assert f["peak_time"] < 4.4 and s["to_3d_mass"] > 0.5 * 40000
+        assert f["peak_momentum"] == pytest.approx(f["peak"], rel=0.05)    # the two force estimates agree
+        res[iv] = f["peak"], f["impulse"][0]
+    (p1, i1), (p2, i2) = res[0.1], res[0.05]
+    assert 50e3 < p2 < 200e3 and i2 > 50e3
+    assert abs(p1 - p2) / p2 <= 0.05, (p1, p2)
+    assert abs(i1 - i2) / i2 <= 0.05, (i1, i2)
+
+
 KOT = ROOT / "cases/kot_dam/couple.toml"
 KOT_DATA = (ROOT / "cases/kot_dam" / "../../../shared/data/avaKot/avaKot.asc").resolve()
 
