@@ -532,9 +532,14 @@ WRAPPER = r'''
 import contextlib, io, os, sys, time
 rank = int(os.environ.get("PMI_RANK", "0"))
 pids = os.environ.get("DAMPM_PIDS")
+def marker(name, text):
+    """A marker file the test polls for, written whole or not at all (the test may read it at once)."""
+    tmp = os.path.join(pids, f".{name}.{os.getpid()}")
+    with open(tmp, "w") as fh:
+        fh.write(text)
+    os.replace(tmp, os.path.join(pids, name))
 if pids:
-    with open(os.path.join(pids, f"rank{rank}"), "w") as fh:
-        fh.write(str(os.getpid()))
+    marker(f"rank{rank}", str(os.getpid()))
 import dampm_kratos.checkpoint as C
 from dampm_kratos.io import h5group as H
 slow = int(os.environ.get("DAMPM_SLOW_CHECKPOINT", "0"))
@@ -556,8 +561,7 @@ if slow:
         with open(path, "wb") as fh:
             fh.write(buf[:len(buf) // 2])
             fh.flush()
-            with open(os.path.join(pids, "in_checkpoint"), "w") as m:
-                m.write(str(path))
+            marker("in_checkpoint", str(path))
             time.sleep(300)
             fh.write(buf[len(buf) // 2:])
     C.file_image = file_image
