@@ -93,3 +93,24 @@ def test_fluid_pressure_and_viscous_stress():
     # expansion below the rest density is not allowed: J stays <= 1 and the fluid carries no tension
     J, s = M.fluid_update(np.ones(1), -L, dt, bulk=K, viscosity=0.0)
     assert J[0] == 1.0 and np.abs(s).max() == 0.0
+
+
+def test_a_rebuilt_deck_continues_a_compressed_fluid_from_its_volume_ratio():
+    """Coupled runs rebuild the deck between intervals from each point's stress. During an impact the
+    fluid's Cauchy stress holds rate terms (artificial bulk viscosity, viscous stress) besides the elastic
+    pressure of its volume ratio J; a deck started from the Cauchy stress would turn them into elastic
+    pressure (a J that was never there). The state stress restarts the same J, and the same pressure."""
+    K, rho, c = 1.08e7, 1000.0, 104.0
+    L = np.zeros((3, 3, 3))
+    L[:, 0, 0] = [-20.0, -5.0, 0.0]                       # compressed at 20 and 5 1/s, and at rest
+    L[:, 0, 1] = 3.0                                      # with shear
+    J0 = np.array([0.995, 0.999, 1.0])
+    J, sig = M.fluid_update(J0, L, 1e-4, bulk=K, viscosity=1e-3, density=rho, size=np.full(3, 0.5),
+                            wave_speed=c, bulk_viscosity=0.5, smagorinsky=0.15)
+    J_cauchy, _ = M.fluid_start_volume_ratio(sig, K)
+    assert abs(J_cauchy[0] / J[0] - 1) > 1e-2               # the rate terms: 7.5 times the elastic compression here
+    st = M.fluid_state_stress(J, K)
+    J_state, p_state = M.fluid_start_volume_ratio(st, K)
+    np.testing.assert_allclose(J_state, J, rtol=1e-14)
+    np.testing.assert_allclose(p_state, K * (1 / J - 1), rtol=1e-12)
+    assert np.all(st[:, 3:] == 0) and np.allclose(st[:, 0], st[:, 2])

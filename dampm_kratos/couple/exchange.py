@@ -101,7 +101,10 @@ def empty_points() -> ParticleSet:
 def points_from_end_state(end: np.ndarray, before: ParticleSet) -> ParticleSet:
     """The 3D points after a KRATOS interval: ``run/end_state.npy`` (id, position, velocity, mass,
     reference volume, stress, material) joined by id with the points the interval started from (their
-    ``column``); acceleration zero (KRATOS is restarted from the points' state)."""
+    ``column``); acceleration zero (KRATOS is restarted from the points' state). The stress is the
+    material model's state (``state_stress``: a fluid's elastic pressure of its volume ratio, without the
+    viscous and bulk-viscous rate terms, which the next deck's first step recomputes), where the end state
+    has it."""
     n = len(end)
     col = np.full(n, -1, np.int64)
     if n and len(before):
@@ -113,7 +116,8 @@ def points_from_end_state(end: np.ndarray, before: ParticleSet) -> ParticleSet:
     arr = {"id": np.asarray(end["id"], np.int64), "position": np.asarray(end["position"], np.float64),
            "volume": np.asarray(end["volume"], np.float64), "mass": np.asarray(end["mass"], np.float64),
            "velocity": np.asarray(end["velocity"], np.float64), "acceleration": np.zeros((n, 3)),
-           "stress": np.asarray(end["stress"], np.float64), "material": np.asarray(end["material"], np.int32),
+           "stress": np.asarray(end["state_stress" if "state_stress" in end.dtype.names else "stress"], np.float64),
+           "material": np.asarray(end["material"], np.int32),
            "column": col}
     pts = ParticleSet(POINTS3D, arr, dict(before.attrs))
     order = np.argsort(pts["id"], kind="stable")

@@ -77,8 +77,7 @@ class MaterialModelProcess(KM.Process):
         for k, rows in self.groups.items():
             c = self.models[k]
             if c["model"] in ("fluid", "viscoplastic"):
-                p0 = np.maximum(-s0[rows, 2], 0.0)
-                self.J[rows] = 1.0 / (1.0 + p0 / c["bulk"])
+                self.J[rows], p0 = m3.fluid_start_volume_ratio(s0[rows], c["bulk"])
                 self.sigma[rows, :3] = -p0[:, None]
             elif c["model"] == "drucker_prager":
                 self.sigma[rows] = s0[rows]
@@ -162,6 +161,22 @@ class MaterialModelProcess(KM.Process):
     def stress_map(self, rows) -> np.ndarray:
         """Cauchy stress of the points ``rows`` in the map frame (n, 6), Pa."""
         return self.grid.stress_to_map(self.sigma[rows])
+
+    def state_stress_map(self, rows) -> np.ndarray:
+        """The stress a deck rebuilt from these points must start from (n, 6), map frame, Pa: a fluid's
+        (and a viscoplastic fluid's) elastic pressure ``K (1/J − 1)``, isotropic — the state that its volume
+        ratio ``J`` holds, without the rate terms (viscous stress, artificial bulk viscosity) that the next
+        step recomputes from the velocity gradient; a granular point's stored stress (also without the
+        bulk-viscous pressure). :meth:`ExecuteBeforeSolutionLoop` turns it back into the same ``J`` and
+        stress, so a coupled run's rebuilt deck continues the material's state."""
+        rows = np.asarray(rows)
+        out = np.array(self.sigma[rows], dtype=np.float64)
+        part = self.part[rows]
+        for k, c in self.models.items():
+            if c["model"] in ("fluid", "viscoplastic"):
+                sel = part == k
+                out[sel] = m3.fluid_state_stress(self.J[rows][sel], c["bulk"])
+        return self.grid.stress_to_map(out)
 
     def volume(self, rows) -> np.ndarray:
         """Current volume of the points ``rows`` [m3]."""

@@ -127,6 +127,24 @@ def fluid_update(J, L, dt, *, bulk, viscosity, density=1000.0, size=None, wave_s
     return J, to_voigt(S)
 
 
+def fluid_state_stress(J, bulk):
+    """The stress that holds a (weakly compressible or viscoplastic) fluid's state: the elastic pressure of
+    its volume ratio, ``σ = −K (1/J − 1) I`` (n, 6) [Pa], without the rate terms (viscous stress,
+    artificial bulk viscosity). A deck that starts from it (``J₀ = 1 / (1 + p₀/K)``, ``p₀ = −σ_zz``)
+    has the same ``J``; the full Cauchy stress would add the rate terms to ``J``."""
+    p = bulk * (1.0 / np.asarray(J, float) - 1.0)
+    out = np.zeros((len(p), 6))
+    out[:, :3] = -p[:, None]
+    return out
+
+
+def fluid_start_volume_ratio(sigma, bulk):
+    """``J₀ = 1 / (1 + p₀/K)`` with ``p₀ = max(−σ_zz, 0)``: a fluid point's volume ratio from its start stress
+    (n, 6) [Pa] (the converter's geostatic stress, or :func:`fluid_state_stress` of a rebuilt deck)."""
+    p0 = np.maximum(-np.asarray(sigma, float)[:, 2], 0.0)
+    return 1.0 / (1.0 + p0 / bulk), p0
+
+
 def shear_rate(Dd):
     """``γ̇ = sqrt(2 D':D')`` [1/s] of deviatoric rates (n, 3, 3)."""
     return np.sqrt(2.0 * np.einsum("pij,pij->p", Dd, Dd))

@@ -37,8 +37,11 @@ from .common import KM, MPM, PointTracker, gauss, load_grid, params_dict, write_
 
 
 #: the points at the end of the run (``run/end_state.npy``); positions, velocities, stresses in the map frame
+#: (``stress``: the Cauchy stress; ``state_stress``: the stress a rebuilt deck starts from, the material model's
+#: state without its rate terms — a fluid's elastic pressure of its volume ratio, a granular point's stored stress)
 END_STATE_DTYPE = np.dtype([("id", "i8"), ("position", "f8", 3), ("velocity", "f8", 3), ("mass", "f8"),
-                            ("volume", "f8"), ("volume_current", "f8"), ("stress", "f8", 6), ("material", "i4")])
+                            ("volume", "f8"), ("volume_current", "f8"), ("stress", "f8", 6), ("material", "i4"),
+                            ("state_stress", "f8", 6)])
 
 
 def Factory(settings, model):
@@ -212,10 +215,12 @@ class PointOutputProcess(KM.Process):
         mat = runtime.SHARED.get("material")
         if mat is not None:
             vol_ref, vol, stress = mat.V0[rows], mat.volume(rows), mat.stress_map(rows)
+            state_stress = mat.state_stress_map(rows)
         else:
             vol = gauss(self.mp, MPM.MP_VOLUME).reshape(-1)[sel]
             vol_ref = vol
             stress = self.grid.stress_to_map(gauss(self.mp, MPM.MP_CAUCHY_STRESS_VECTOR).reshape(-1, 6)[sel])
+            state_stress = stress
         end = np.zeros(len(rows), END_STATE_DTYPE)
         end["id"] = self.state["id"][rows]
         end["position"] = self.grid.to_map(pos)
@@ -224,6 +229,7 @@ class PointOutputProcess(KM.Process):
         end["volume"] = vol_ref
         end["volume_current"] = vol
         end["stress"] = stress
+        end["state_stress"] = state_stress
         end["material"] = self.state["material"][rows]
         path = Path(self.p["summary_file"]).parent / "end_state.npy"
         path.parent.mkdir(parents=True, exist_ok=True)
