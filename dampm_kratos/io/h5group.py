@@ -113,7 +113,8 @@ def _uniform(a) -> bool:
     first = a.flat[0]
     if a.dtype.kind == "f" and not np.isfinite(first):
         return False
-    return bool(np.all(a == first))
+    head = a[:1024]     # most fields differ within their first rows: no pass over the whole array
+    return bool(np.all(head == first)) and bool(np.all(a == first))
 
 
 def _dcpl(shape, dtype, *, fill=None, early=False):
@@ -143,13 +144,16 @@ def _field_attrs(d, f):
     d.attrs["doc"] = f.doc
 
 
-def write_group(h5, parts: ParticleSet, group: str = "particles"):
-    """Write a particle set into an open file (or group) as ``/<group>/<field>`` (module docstring)."""
+def write_group(h5, parts: ParticleSet, group: str = "particles", *, uniform=None):
+    """Write a particle set into an open file (or group) as ``/<group>/<field>`` (module docstring).
+
+    ``uniform``: the names of the fields known to hold one value (found by the caller already), or None
+    to test each field here."""
     g = h5.require_group(group)
     n = len(parts)
     for f in parts.schema:
         a = np.ascontiguousarray(parts[f.name], dtype=f.dtype)
-        if _uniform(a):
+        if (_uniform(a) if uniform is None else f.name in uniform):
             d = _create(g, f.name, a.shape, f.dtype, fill=a.flat[0])   # no chunk written
         else:
             d = _create(g, f.name, a.shape, f.dtype)
@@ -452,8 +456,9 @@ def write_file_direct(path, parts: ParticleSet, *, before=None, group: str = "pa
     that hold one value, the others chunked with Fletcher-32, HDF5's own filter). No image of the file in
     memory; the datasets read back as :func:`write_group`'s into a file image."""
     n = len(parts)
-    need = (1 << 20) + sum(0 if _uniform(np.asarray(parts[f.name])) else
-                           n * f.itemsize + 4 * (n // CHUNK_ROWS + 1) + 4096 for f in parts.schema)
+    uniform = {f.name for f in parts.schema if _uniform(np.asarray(parts[f.name], dtype=f.dtype))}
+    need = (1 << 20) + sum(0 if f.name in uniform else n * f.itemsize + 4 * (n // CHUNK_ROWS + 1) + 4096
+                           for f in parts.schema)
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
     try:
         if hasattr(os, "posix_fallocate"):
@@ -470,7 +475,7 @@ def write_file_direct(path, parts: ParticleSet, *, before=None, group: str = "pa
         with h5py.File(f, "w", libver=LIBVER) as h5:
             if before is not None:
                 before(h5)
-            write_group(h5, parts, group)
+            write_group(h5, parts, group, uniform=uniform)
     finally:
         f.close()
 

@@ -153,12 +153,30 @@ def particles_preview(terrain, pos, values, *, polygon=None, extent=None, size=8
     """
     c = _canvas(terrain, extent, size)
     px, w, h, x0, y1, img = c["px"], c["w"], c["h"], c["x0"], c["y1"], c["img"]
-    ci = np.floor((pos[:, 0] - x0) / px).astype(np.int64)
-    cj = np.floor((y1 - pos[:, 1]) / px).astype(np.int64)
-    ok = (ci >= 0) & (ci < w) & (cj >= 0) & (cj < h)
-    flat = cj[ok] * w + ci[ok]
-    count = np.bincount(flat, minlength=w * h)
-    total = np.bincount(flat, weights=values[ok], minlength=w * h)
+    count = np.zeros(w * h, np.int64)
+    total = np.zeros(w * h)
+    values = np.asarray(values, dtype=np.float64)
+    # the pixel of each particle, by blocks through reused buffers (no fresh pages for millions of particles)
+    block = min(len(pos), 1 << 18)
+    ci, cj = np.empty(block), np.empty(block)
+    for b0 in range(0, len(pos), block):
+        b1 = min(len(pos), b0 + block)
+        fi, fj = ci[:b1 - b0], cj[:b1 - b0]
+        np.subtract(pos[b0:b1, 0], x0, out=fi)
+        fi /= px
+        np.floor(fi, out=fi)
+        np.subtract(y1, pos[b0:b1, 1], out=fj)
+        fj /= px
+        np.floor(fj, out=fj)
+        ok = (fi >= 0) & (fi < w) & (fj >= 0) & (fj < h)
+        fj *= w
+        fj += fi                     # the flat pixel index, exact in float64
+        wts = values[b0:b1]
+        if not ok.all():
+            fj, wts = fj[ok], wts[ok]
+        flat = fj.astype(np.int64)
+        count += np.bincount(flat, minlength=w * h)
+        total += np.bincount(flat, weights=wts, minlength=w * h)
     hit = count > 0
     vmin, vmax, span = _range(values)
     mean = np.zeros(w * h)

@@ -75,7 +75,10 @@ def lattice_columns_numpy(mask, xmin, ymax, s, field, gx0, gy0, gdx, gdy, interp
                           block_rows=256):
     """:func:`lattice_columns_reference` for processes without numba: the lattice is separable, so the
     bilinear weights are taken per row and per column and combined in blocks of ``block_rows`` rows (memory
-    bounded by the block); the same floating-point operations, in the same order, as the compiled kernel."""
+    bounded by the block); the same floating-point operations, in the same order, as the compiled kernel.
+
+    A block whose cells are mostly inside Ψ is computed densely (every cell of its rows, by broadcasting
+    the row and column factors, then the cells of the mask kept), a sparse block at its cells only."""
     rows, cols = mask.shape
     ny, nx = field.shape
     ix, iy = 1.0 / gdx, 1.0 / gdy
@@ -89,20 +92,38 @@ def lattice_columns_numpy(mask, xmin, ymax, s, field, gx0, gy0, gdx, gdy, interp
     for r0 in range(0, rows, block_rows):
         r1 = min(rows, r0 + block_rows)
         m = np.asarray(mask[r0:r1], dtype=bool)
-        rr, cc = np.nonzero(m)
-        k = len(rr)
+        k = int(np.count_nonzero(m))
         if not k:
             continue
         y = ymax - (np.arange(r0, r1) + 0.5) * s
-        pos[p:p + k, 0] = x[cc]
-        pos[p:p + k, 1] = y[rr]
+        out = slice(p, p + k)
         if interpolate:
             fy = np.minimum(np.maximum((y - gy0) * iy, 0.0), ny - 1.0)
             j = np.minimum(fy.astype(np.int64), ny - 2)
-            ty = (fy - j)[rr]
-            jr, ic, t = j[rr], i[cc], tx[cc]
-            height[p:p + k] = ((1 - t) * (1 - ty) * field[jr, ic] + t * (1 - ty) * field[jr, ic + 1]
-                               + (1 - t) * ty * field[jr + 1, ic] + t * ty * field[jr + 1, ic + 1])
+            ty = fy - j
+        if 2 * k >= m.size:             # dense: the block's rows whole, then the mask's cells
+            full = k == m.size
+            if full:
+                blk = pos[out].reshape(r1 - r0, cols, 2)
+                blk[:, :, 0] = x[None, :]
+                blk[:, :, 1] = y[:, None]
+            else:
+                pos[out, 0] = np.broadcast_to(x[None, :], m.shape)[m]
+                pos[out, 1] = np.broadcast_to(y[:, None], m.shape)[m]
+            if interpolate:
+                t, u = tx[None, :], ty[:, None]
+                f0, f1 = field[j], field[j + 1]          # the rows j and j + 1 of each lattice row
+                h = ((1 - t) * (1 - u) * f0[:, i] + t * (1 - u) * f0[:, i + 1]
+                     + (1 - t) * u * f1[:, i] + t * u * f1[:, i + 1])
+                height[out] = h.ravel() if full else h[m]
+        else:
+            rr, cc = np.nonzero(m)
+            pos[out, 0] = x[cc]
+            pos[out, 1] = y[rr]
+            if interpolate:
+                jr, ic, t, u = j[rr], i[cc], tx[cc], ty[rr]
+                height[out] = ((1 - t) * (1 - u) * field[jr, ic] + t * (1 - u) * field[jr, ic + 1]
+                               + (1 - t) * u * field[jr + 1, ic] + t * u * field[jr + 1, ic + 1])
         p += k
 
 
