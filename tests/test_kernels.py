@@ -170,17 +170,20 @@ def test_lattice_columns_accept_a_non_contiguous_mask_and_field():
 @pytest.mark.parametrize("seed", SEEDS)
 def test_column_state_matches_reference(seed):
     rng = np.random.default_rng(500 + seed)
-    n = int(rng.integers(1, 20000))
+    n = int(rng.integers(1, 150000))
     height = rng.uniform(0.0, 30.0, n)
     area = rng.uniform(0.01, 25.0, n)
     density, k_earth, g = rng.uniform(500, 3000), rng.uniform(0.3, 2.0), rng.uniform(9.7, 9.9)
     id0, mat_id = int(rng.integers(0, 10**9)), int(rng.integers(0, 100))
     res = {}
-    for name, fn in (("numba", kc.column_state), ("ref", kc.column_state_reference)):
+    for name, fn in (("numba", kc.column_state), ("ref", kc.column_state_reference), ("numpy", kc.column_state_numpy)):
         mass, volume, stress = np.full(n, np.nan), np.full(n, np.nan), np.full((n, 3), np.nan)
         ids, material = np.full(n, -1, np.int64), np.full(n, -1, np.int32)
         fn(height, area, density, k_earth, g, mass, volume, stress, ids, id0, material, mat_id)
         res[name] = mass, volume, stress, ids, material
+    # the blocked numpy path of a process without numba (dampm particles) is the compiled kernel, exactly
+    for u, v in zip(res["numpy"], res["numba"]):
+        np.testing.assert_array_equal(u, v)
     (mg, vg, sg, ig, tg), (mr, vr, sr, ir, tr) = res["numba"], res["ref"]
     np.testing.assert_allclose(vg, vr, rtol=RTOL, atol=0)
     np.testing.assert_allclose(mg, mr, rtol=RTOL, atol=0)

@@ -71,15 +71,23 @@ def column_state_reference(height, area, density, k_earth, g, mass, volume, stre
     material[:] = material_id
 
 
+#: lattice cells per block of :func:`lattice_columns_numpy`: its temporaries (0.5 MiB each) stay in the cache
+#: (blocks of 256 rows of 2000 cells took 4 times as long, 0.29 s against 0.07 s at 4·10⁶ cells)
+BLOCK_CELLS = 1 << 16
+
+
 def lattice_columns_numpy(mask, xmin, ymax, s, field, gx0, gy0, gdx, gdy, interpolate, pos, area, height,
-                          block_rows=256):
+                          block_rows=None):
     """:func:`lattice_columns_reference` for processes without numba: the lattice is separable, so the
     bilinear weights are taken per row and per column and combined in blocks of ``block_rows`` rows (memory
-    bounded by the block); the same floating-point operations, in the same order, as the compiled kernel.
+    bounded by the block; default: :data:`BLOCK_CELLS` cells); the same floating-point operations, in the
+    same order, as the compiled kernel.
 
     A block whose cells are mostly inside Ψ is computed densely (every cell of its rows, by broadcasting
     the row and column factors, then the cells of the mask kept), a sparse block at its cells only."""
     rows, cols = mask.shape
+    if block_rows is None:
+        block_rows = max(1, BLOCK_CELLS // max(cols, 1))
     ny, nx = field.shape
     ix, iy = 1.0 / gdx, 1.0 / gdy
     field = np.ascontiguousarray(field, dtype=np.float64)
@@ -138,11 +146,32 @@ def lattice_columns(mask, xmin, ymax, s, field, gx0, gy0, gdx, gdy, interpolate,
                      bool(interpolate), pos, area, height)
 
 
+def column_state_numpy(height, area, density, k_earth, g, mass, volume, stress, ids, id0, material, material_id):
+    """:func:`column_state_reference` for processes without numba: the same operations in the same order, in
+    blocks of :data:`BLOCK_CELLS` columns through one reused buffer (no temporaries of the full length)."""
+    n = len(height)
+    c = -0.5 * k_earth * density * g
+    buf = np.empty(min(n, BLOCK_CELLS))
+    for b0 in range(0, n, BLOCK_CELLS):
+        b1 = min(n, b0 + BLOCK_CELLS)
+        h, t = height[b0:b1], buf[:b1 - b0]
+        np.multiply(h, area[b0:b1], out=volume[b0:b1])
+        np.multiply(density, volume[b0:b1], out=mass[b0:b1])
+        np.multiply(c, h, out=t)
+        t *= h
+        stress[b0:b1, 0] = t
+        stress[b0:b1, 1] = t
+        stress[b0:b1, 2] = 0.0
+        ids[b0:b1] = np.arange(id0 + b0, id0 + b1)
+    material[:] = material_id
+
+
 def column_state(height, area, density, k_earth, g, mass, volume, stress, ids, id0=0, material=None, material_id=0):
-    """:func:`column_state_reference`, compiled (one pass) when :func:`~dampm_kratos.kernels.interp.use_compiled`."""
+    """:func:`column_state_reference`, compiled (one pass) when :func:`~dampm_kratos.kernels.interp.use_compiled`,
+    else :func:`column_state_numpy`."""
     if not use_compiled():
-        return column_state_reference(height, area, density, k_earth, g, mass, volume, stress, ids, id0, material,
-                                      material_id)
+        return column_state_numpy(height, area, density, k_earth, g, mass, volume, stress, ids, id0, material,
+                                  material_id)
     from .columns_compiled import _column_state
     _column_state(height, area, float(density), float(k_earth), float(g), mass, volume, stress, ids, int(id0),
                   material, int(material_id))
