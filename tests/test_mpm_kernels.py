@@ -444,3 +444,51 @@ def test_tangent_projection_turns_with_the_surface():
     w = got[0] @ gn[0]
     assert math.isclose(got[0, 0] ** 2 + got[0, 1] ** 2 + w * w, 101.0, rel_tol=1e-12)
     assert got[0, 1] < 1.0 and got[0, 0] > 0
+
+
+# --- splitting long columns --------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("nbins", [1, 37])
+def test_split_kernels_match_reference(seed, nbins):
+    """The plan (which columns split: both halves on usable cells, fewer than max_levels splits) and the halves
+    (mass, volume, area, footprint, positions, ids, strip flags, cells, histogram, extent) exactly as the
+    numpy references; with one histogram bin (one rank) the histogram is left alone."""
+    rng = np.random.default_rng(700 + seed)
+    nx, ny, dx, dy, x0, y0 = 40, 30, rng.uniform(0.5, 3.0), rng.uniform(0.5, 3.0), rng.uniform(-1e3, 1e3), 50.0
+    valid = rng.random((ny - 1, nx - 1)) > 0.1
+    n, k = 500, 120
+    pos = np.column_stack([x0 + rng.uniform(-2, nx + 1, n) * dx, y0 + rng.uniform(-2, ny + 1, n) * dy])
+    fp = rng.normal(0.0, 1.5 * dx, (n, 4)).astype(np.float32)
+    fp[:10, 2:] = fp[:10, :2]                          # ties: equal half-axes
+    ids = np.arange(n, dtype=np.int64) + (rng.integers(0, 5, n) << 32)
+    idx = np.sort(rng.choice(n, k, replace=False)).astype(np.int64)
+    geo = dict(x0=x0, y0=y0, dx=dx, dy=dy)
+    out = {}
+    for name, plan, apply in (("ref", mpm.split_plan_reference, mpm.split_apply_reference),
+                              ("numba", mpm.split_plan, mpm.split_apply)):
+        i = idx.copy()
+        m = plan(i, pos, fp, ids, valid, nx=nx, ny=ny, edge=1, max_levels=3, **geo)
+        kept = i[:m].copy()
+        # the store's copies of the parents appended (ParticleStore.duplicate), the same fields on both sides
+        state = {"pos": np.concatenate([pos, pos[kept]]), "fp": np.concatenate([fp, fp[kept]]),
+                 "ids": np.concatenate([ids, ids[kept]]), "hist": np.full(nbins, 1000, np.int64)}
+        r2 = np.random.default_rng(800 + seed)
+        state["mass"] = r2.uniform(1, 2, n)[np.r_[np.arange(n), kept]]
+        state["flags"] = r2.integers(0, 4, n + m).astype(np.uint8)
+        state["cells"] = r2.integers(0, nbins, n + m).astype(np.int64)
+        state["volume"], state["area"] = state["mass"] * 2.0, state["mass"] * 3.0
+        ret = apply(kept, n, state["pos"], state["fp"], state["ids"], state["mass"], state["volume"], state["area"],
+                    state["flags"], state["cells"], state["hist"], axis=seed % 2, own_lo=5, own_hi=20, **geo)
+        out[name] = (m, kept, ret, state)
+    (mr, kr, rr, sr), (mg, kg, rg, sg) = out["ref"], out["numba"]
+    assert 0 < mr < k and mr == mg and np.array_equal(kr, kg)
+    assert rr == rg
+    for key in sr:
+        np.testing.assert_array_equal(sg[key], sr[key], err_msg=key)
+    if nbins == 1:
+        assert sr["hist"][0] == 1000
+    # the halves keep mass and centre of mass, their ids are the children's
+    a, b = sr["ids"][kr], sr["ids"][n:]
+    assert np.all((a >> 32) % 2 == 1) and np.array_equal(b - a, np.full(mr, 1 << 32))
+    np.testing.assert_allclose(0.5 * (sr["pos"][kr] + sr["pos"][n:]), pos[kr], rtol=0, atol=1e-9)

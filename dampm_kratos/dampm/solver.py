@@ -28,6 +28,7 @@ import typing
 import numpy as np
 
 from ..kernels import mpm
+from ..kernels.mpm import ID_BITS, child_ids  # noqa: F401  (the id rule of splits, documented here)
 from ..parallel.balance import StripBalancer, TooManyRanks
 from ..parallel.decomposition import HALO, SerialDecomposition
 from ..particles.particleset import ParticleSet
@@ -91,22 +92,6 @@ def terrain_hessian(terrain, scale=0.0):
     hxy, hxx = np.gradient(gx, terrain.dy, terrain.dx)
     hyy, hyx = np.gradient(gy, terrain.dy, terrain.dx)
     return np.stack([hxx, 0.5 * (hxy + hyx), hyy], -1)
-
-
-#: bits of a column id below which the initial column's index lies; above it the column's place in the
-#: binary tree of its splits (0 for a column never split)
-ID_BITS = 32
-
-
-def child_ids(ids, max_levels):
-    """Ids of the two halves of split columns: with ``id = i + (h - 1) 2^32`` (``i`` the initial column,
-    ``h`` its heap index in the tree of splits, 1 for the initial column), the halves are the heap nodes
-    ``2h`` and ``2h + 1``. Returns ``(id_a, id_b, ok)``; ``ok`` is False past ``max_levels`` splits."""
-    ids = np.asarray(ids, dtype=np.int64)
-    low = ids & ((1 << ID_BITS) - 1)
-    h = (ids >> ID_BITS) + 1
-    ok = h < (1 << max_levels)
-    return low + ((2 * h - 1) << ID_BITS), low + ((2 * h) << ID_BITS), ok
 
 
 def init_footprints(parts):
@@ -365,62 +350,28 @@ class Solver:
         A split that would put a half off the usable DTM, or past ``split_levels``, is not made. The halves
         take the ids of the children in a binary tree per initial column (:func:`child_ids`), so the ids do
         not depend on the rank count. Updates this step's accounting (``st``: extent, strip leavers; ``hist``)
-        so that the reductions, the next time step and the migration see the new columns."""
+        so that the reductions, the next time step and the migration see the new columns
+        (:func:`~dampm_kratos.kernels.mpm.split_plan`, :func:`~dampm_kratos.kernels.mpm.split_apply`)."""
         t, ph = self.terrain, self.phys
         p = self.p
-        fp = p["footprint"][idx]
-        r1, r2 = fp[:, :2], fp[:, 2:]
-        long1 = np.einsum("ij,ij->i", r1, r1) >= np.einsum("ij,ij->i", r2, r2)
-        d = np.where(long1[:, None], r1, r2)
-        x = p["position"][idx]
-        xa, xb = x - 0.5 * d, x + 0.5 * d
-        ida, idb, ok = child_ids(p["id"][idx], ph.split_levels)
-        ok &= self._usable(xa) & self._usable(xb)
-        if not ok.any():
+        k = mpm.split_plan(idx, p["position"], p["footprint"], p["id"], self.tf.valid_cell, x0=t.x0, y0=t.y0,
+                           dx=t.dx, dy=t.dy, nx=t.nx, ny=t.ny, edge=EDGE, max_levels=ph.split_levels)
+        if not k:
             return
-        idx, d, xa, xb, ida, idb = idx[ok], d[ok], xa[ok], xb[ok], ida[ok], idb[ok]
-        long1 = long1[ok]
-        flags, cells = self._store.extra("flags"), self._store.extra("cell")
-        # the parents' old strip status and histogram entries are replaced by the halves'
-        was_leaving = int(np.count_nonzero(flags[idx] == mpm.FLAG_LEAVING))
-        self.balance.count_cells(hist, cells[idx], -1)
-        half = np.where(long1[:, None], np.column_stack([0.5 * d, p["footprint"][idx, 2:]]),
-                        np.column_stack([p["footprint"][idx, :2], 0.5 * d]))
-        p["footprint"][idx] = half
-        for f in ("mass", "volume", "area"):
-            p[f][idx] *= 0.5
-        p["position"][idx] = xa
-        p["id"][idx] = ida
-        child = {k: np.array(a[idx]) for k, a in p.items()}
-        child["position"] = xb
-        child["id"] = idb
+        idx = idx[:k]
         n0 = len(self._store)
-        self._store.append(child)
-        new = np.concatenate([idx, np.arange(n0, n0 + len(idx))])
-        pos = self._store.view()["position"][new]
-        c = self.balance.axis_cells(pos)
-        leaving = (c < own_lo) | (c >= own_hi)
-        flags, cells = self._store.extra("flags"), self._store.extra("cell")
-        flags[new] = np.where(leaving, mpm.FLAG_LEAVING, mpm.FLAG_KEEP)
-        cells[new] = c
-        self.balance.count_cells(hist, c, 1)
-        st[_ST["leaving"]] += int(np.count_nonzero(leaving)) - was_leaving
-        st[_ST["xmin"]] = min(st[_ST["xmin"]], float(pos[:, 0].min()))
-        st[_ST["xmax"]] = max(st[_ST["xmax"]], float(pos[:, 0].max()))
-        st[_ST["ymin"]] = min(st[_ST["ymin"]], float(pos[:, 1].min()))
-        st[_ST["ymax"]] = max(st[_ST["ymax"]], float(pos[:, 1].max()))
-        self.splits += len(idx)
-
-    def _usable(self, xy):
-        """Points inside the usable DTM (cells ``EDGE .. n-2-EDGE`` whose four nodes hold data)."""
-        t = self.terrain
-        ci = np.floor((xy[:, 0] - t.x0) * (1.0 / t.dx))
-        cj = np.floor((xy[:, 1] - t.y0) * (1.0 / t.dy))
-        ok = np.isfinite(ci) & np.isfinite(cj) & (ci >= EDGE) & (ci <= t.nx - 2 - EDGE) & (cj >= EDGE) & \
-            (cj <= t.ny - 2 - EDGE)
-        out = np.zeros(len(xy), bool)
-        out[ok] = self.tf.valid_cell[cj[ok].astype(np.int64), ci[ok].astype(np.int64)]
-        return out
+        self._store.duplicate(idx)             # the second halves: copies of their parents, changed below
+        p = self.p
+        leaving, xmin, xmax, ymin, ymax = mpm.split_apply(
+            idx, n0, p["position"], p["footprint"], p["id"], p["mass"], p["volume"], p["area"],
+            self._store.extra("flags"), self._store.extra("cell"), hist, x0=t.x0, y0=t.y0, dx=t.dx, dy=t.dy,
+            axis=self.balance.axis, own_lo=own_lo, own_hi=own_hi)
+        st[_ST["leaving"]] += leaving
+        st[_ST["xmin"]] = min(st[_ST["xmin"]], xmin)
+        st[_ST["xmax"]] = max(st[_ST["xmax"]], xmax)
+        st[_ST["ymin"]] = min(st[_ST["ymin"]], ymin)
+        st[_ST["ymax"]] = max(st[_ST["ymax"]], ymax)
+        self.splits += k
 
     def _peaks(self, grid, nodes, box):
         j0, i0, _, _ = box

@@ -34,7 +34,8 @@ from .interp import bilinear_reference
 __all__ = ["GRID_FIELDS", "NODE_FIELDS", "STATS", "FLAG_KEEP", "FLAG_GONE", "FLAG_NONFINITE", "FLAG_LEAVING",
            "p2g", "grid_update", "g2p", "g2p_accounted", "update_peaks", "column_stats", "stress_reference",
            "FRICTIONLESS", "COULOMB", "VOELLMY", "BINGHAM", "HERSCHEL_BULKLEY", "H_DRY", "THICKNESS_PARTICLES",
-           "THICKNESS_GRID", "tangent_projection", "spread_half_width", "spread_min_area", "SPREAD_MIN_SIDE"]
+           "THICKNESS_GRID", "tangent_projection", "spread_half_width", "spread_min_area", "SPREAD_MIN_SIDE", "split_plan",
+           "split_apply", "ID_BITS", "child_ids"]
 
 #: P2G accumulators, the last axis of the grid block ``grid[..., k]`` (one cache line per node):
 #: mass [kg], momentum x, y [kg m/s], internal force x, y [N], volume [m³], covered plan area [m²]
@@ -478,6 +479,95 @@ def update_peaks_reference(grid, nodes, slope, thickness, speed, pressure, arriv
     arr[wet & ~np.isfinite(arr)] = time
 
 
+# --- splitting long columns (solver._split): the plan and the halves ---------------------------------------
+#: bits of a column id below which the initial column's index lies; above it the column's place in the
+#: binary tree of its splits (0 for a column never split)
+ID_BITS = 32
+
+
+def child_ids(ids, max_levels):
+    """Ids of the two halves of split columns: with ``id = i + (h - 1) 2^32`` (``i`` the initial column,
+    ``h`` its heap index in the tree of splits, 1 for the initial column), the halves are the heap nodes
+    ``2h`` and ``2h + 1``. Returns ``(id_a, id_b, ok)``; ``ok`` is False past ``max_levels`` splits."""
+    ids = np.asarray(ids, dtype=np.int64)
+    low = ids & ((1 << ID_BITS) - 1)
+    h = (ids >> ID_BITS) + 1
+    ok = h < (1 << max_levels)
+    return low + ((2 * h - 1) << ID_BITS), low + ((2 * h) << ID_BITS), ok
+
+
+def _usable_reference(xy, x0, y0, dx, dy, nx, ny, edge, valid_cell):
+    ci = np.floor((xy[:, 0] - x0) * (1.0 / dx))
+    cj = np.floor((xy[:, 1] - y0) * (1.0 / dy))
+    ok = np.isfinite(ci) & np.isfinite(cj) & (ci >= edge) & (ci <= nx - 2 - edge) & (cj >= edge) & (cj <= ny - 2 - edge)
+    out = np.zeros(len(xy), bool)
+    out[ok] = valid_cell[cj[ok].astype(np.int64), ci[ok].astype(np.int64)]
+    return out
+
+
+def _split_axis_reference(footprint):
+    """The longer footprint half-axis ``d`` (float32, shape (k, 2)) and whether it is ``r1``."""
+    r1, r2 = footprint[:, :2], footprint[:, 2:]
+    long1 = np.einsum("ij,ij->i", r1, r1) >= np.einsum("ij,ij->i", r2, r2)
+    return np.where(long1[:, None], r1, r2), long1
+
+
+def split_plan_reference(idx, pos, footprint, ids, valid_cell, *, x0, y0, dx, dy, nx, ny, edge, max_levels):
+    """Which of the columns ``idx`` (longer than the split length) are split: both halves, at ``x ∓ d/2`` with
+    ``d`` the longer footprint half-axis, inside the usable DTM (cells ``edge .. n-2-edge``, valid) and fewer
+    than ``max_levels`` splits so far (ids: :func:`child_ids`). The kept entries are moved to the front of
+    ``idx`` (in order); returns how many."""
+    d, _ = _split_axis_reference(footprint[idx])
+    x = pos[idx]
+    _, _, ok = child_ids(ids[idx], max_levels)
+    ok = ok & _usable_reference(x - 0.5 * d, x0, y0, dx, dy, nx, ny, edge, valid_cell) & \
+        _usable_reference(x + 0.5 * d, x0, y0, dx, dy, nx, ny, edge, valid_cell)
+    k = int(ok.sum())
+    idx[:k] = idx[ok]
+    return k
+
+
+def split_apply_reference(idx, n0, pos, footprint, ids, mass, volume, area, flags, cells, hist, *, x0, y0, dx, dy,
+                          axis, own_lo, own_hi):
+    """Make the halves of the columns ``idx``, whose copies are the rows ``n0 .. n0 + len(idx)`` (in place).
+
+    Each half gets half the mass, volume and area, the footprint with its longer half-axis ``d`` halved, the
+    position ``x ∓ d/2`` and the id of its node in the binary tree of splits (:func:`child_ids`); both
+    are flagged against this rank's strip ``[own_lo, own_hi)`` along ``axis`` and counted in ``hist`` (the
+    parents' old entries removed) when it has more than one bin. Returns ``(leaving, xmin, xmax, ymin,
+    ymax)``: the change in the count of columns beyond the strip and the halves' extent."""
+    k = len(idx)
+    new = n0 + np.arange(k)
+    fp = footprint[idx]
+    d, long1 = _split_axis_reference(fp)
+    x = pos[idx]
+    ida, idb, _ = child_ids(ids[idx], 62)
+    was_leaving = int(np.count_nonzero(flags[idx] == FLAG_LEAVING))
+    if len(hist) > 1:
+        np.add.at(hist, np.minimum(cells[idx], len(hist) - 1), -1)
+    half = np.where(long1[:, None], np.column_stack([0.5 * d, fp[:, 2:]]), np.column_stack([fp[:, :2], 0.5 * d]))
+    footprint[idx] = half
+    footprint[new] = half
+    for a in (mass, volume, area):
+        a[idx] *= 0.5
+        a[new] = a[idx]
+    pos[idx] = x - 0.5 * d
+    pos[new] = x + 0.5 * d
+    ids[idx] = ida
+    ids[new] = idb
+    both = np.concatenate([idx, new])
+    xy = pos[both]
+    c = np.floor((xy[:, axis] - (x0, y0)[axis]) * (1.0 / (dx, dy)[axis])).astype(np.int64)
+    leaving = (c < own_lo) | (c >= own_hi)
+    flags[both] = np.where(leaving, FLAG_LEAVING, FLAG_KEEP)
+    cells[both] = c
+    if len(hist) > 1:
+        np.add.at(hist, np.minimum(c, len(hist) - 1), 1)
+    return (int(np.count_nonzero(leaving)) - was_leaving, float(xy[:, 0].min()), float(xy[:, 0].max()),
+            float(xy[:, 1].min()), float(xy[:, 1].max()))
+
+
+
 # --- dispatch: the compiled kernels (numba is a dependency) -----------------------------------------------------
 from . import mpm_compiled as _c  # noqa: E402
 
@@ -555,3 +645,18 @@ def update_peaks(grid, nodes, slope, thickness, speed, pressure, arrival, *, j0,
 def column_stats(pos, vel, mass, height, g):
     """Compiled :func:`column_stats_reference`."""
     return _c.column_stats(pos, vel, mass, height, float(g))
+
+
+def split_plan(idx, pos, footprint, ids, valid_cell, *, x0, y0, dx, dy, nx, ny, edge, max_levels):
+    """Compiled :func:`split_plan_reference`."""
+    return int(_c.split_plan(idx, pos, footprint, ids, valid_cell, float(x0), float(y0), float(dx), float(dy),
+                             int(nx), int(ny), int(edge), int(max_levels)))
+
+
+def split_apply(idx, n0, pos, footprint, ids, mass, volume, area, flags, cells, hist, *, x0, y0, dx, dy, axis,
+                own_lo, own_hi):
+    """Compiled :func:`split_apply_reference`."""
+    out = _c.split_apply(idx, int(n0), pos, footprint, ids, mass, volume, area, flags, cells, hist, float(x0),
+                         float(y0), float(dx), float(dy), int(axis), int(max(own_lo, -(2 ** 62))),
+                         int(min(own_hi, 2 ** 62)))
+    return int(out[0]), float(out[1]), float(out[2]), float(out[3]), float(out[4])

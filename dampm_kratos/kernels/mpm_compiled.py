@@ -694,3 +694,108 @@ def column_stats(pos, vel, mass, height, g):
         out[9] = min(out[9], y)
         out[10] = max(out[10], y)
     return out
+
+
+# --- splitting long columns (mpm.split_plan_reference, mpm.split_apply_reference) -------------------------
+# Exact arithmetic of the references (no fastmath: the float32 footprint lengths decide which axis is split).
+_exact = numba.njit(cache=True, nogil=True)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _usable(x, y, x0, y0, dx, dy, nx, ny, edge, valid_cell):
+    ci = math.floor((x - x0) * (1.0 / dx))
+    cj = math.floor((y - y0) * (1.0 / dy))
+    if not (math.isfinite(ci) and math.isfinite(cj)):
+        return False
+    if ci < edge or ci > nx - 2 - edge or cj < edge or cj > ny - 2 - edge:
+        return False
+    return valid_cell[int(cj), int(ci)]
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _split_axis(footprint, q):
+    r1x, r1y, r2x, r2y = footprint[q, 0], footprint[q, 1], footprint[q, 2], footprint[q, 3]
+    if r1x * r1x + r1y * r1y >= r2x * r2x + r2y * r2y:     # float32, as the reference's einsum
+        return True, r1x, r1y
+    return False, r2x, r2y
+
+
+@_exact
+def split_plan(idx, pos, footprint, ids, valid_cell, x0, y0, dx, dy, nx, ny, edge, max_levels):
+    k = 0
+    lim = np.int64(1) << max_levels
+    for m in range(idx.shape[0]):
+        q = idx[m]
+        if (ids[q] >> 32) + 1 >= lim:
+            continue
+        _, ddx, ddy = _split_axis(footprint, q)
+        hx = np.float64(np.float32(0.5) * ddx)
+        hy = np.float64(np.float32(0.5) * ddy)
+        x, y = pos[q, 0], pos[q, 1]
+        if (_usable(x - hx, y - hy, x0, y0, dx, dy, nx, ny, edge, valid_cell)
+                and _usable(x + hx, y + hy, x0, y0, dx, dy, nx, ny, edge, valid_cell)):
+            idx[k] = q
+            k += 1
+    return k
+
+
+@_exact
+def split_apply(idx, n0, pos, footprint, ids, mass, volume, area, flags, cells, hist, x0, y0, dx, dy, axis,
+                own_lo, own_hi):
+    nh = hist.shape[0]
+    o = x0 if axis == 0 else y0
+    inv = 1.0 / (dx if axis == 0 else dy)
+    leave = 0
+    xmin = ymin = np.inf
+    xmax = ymax = -np.inf
+    lowmask = (np.int64(1) << 32) - 1
+    for m in range(idx.shape[0]):
+        q = idx[m]
+        r = n0 + m
+        if flags[q] == 3:
+            leave -= 1
+        if nh > 1:
+            hist[min(cells[q], nh - 1)] -= 1
+        long1, ddx, ddy = _split_axis(footprint, q)
+        hx32 = np.float32(0.5) * ddx
+        hy32 = np.float32(0.5) * ddy
+        if long1:
+            footprint[q, 0] = hx32
+            footprint[q, 1] = hy32
+        else:
+            footprint[q, 2] = hx32
+            footprint[q, 3] = hy32
+        for k in range(4):
+            footprint[r, k] = footprint[q, k]
+        mass[q] *= 0.5
+        mass[r] = mass[q]
+        volume[q] *= 0.5
+        volume[r] = volume[q]
+        area[q] *= 0.5
+        area[r] = area[q]
+        hx = np.float64(hx32)
+        hy = np.float64(hy32)
+        x, y = pos[q, 0], pos[q, 1]
+        pos[q, 0] = x - hx
+        pos[q, 1] = y - hy
+        pos[r, 0] = x + hx
+        pos[r, 1] = y + hy
+        low = ids[q] & lowmask
+        h = (ids[q] >> 32) + 1
+        ids[q] = low + ((2 * h - 1) << 32)
+        ids[r] = low + ((2 * h) << 32)
+        for s in (q, r):
+            c = np.int64(math.floor((pos[s, axis] - o) * inv))
+            if c < own_lo or c >= own_hi:
+                flags[s] = 3
+                leave += 1
+            else:
+                flags[s] = 0
+            cells[s] = c
+            if nh > 1:
+                hist[min(c, nh - 1)] += 1
+            xmin = min(xmin, pos[s, 0])
+            xmax = max(xmax, pos[s, 0])
+            ymin = min(ymin, pos[s, 1])
+            ymax = max(ymax, pos[s, 1])
+    return np.array([leave, xmin, xmax, ymin, ymax], dtype=np.float64)

@@ -61,6 +61,14 @@ class ParticleSet:
             self._arrays[f.name] = a
         self.attrs = dict(attrs or {})
 
+    @classmethod
+    def of_checked(cls, schema: Schema, arrays: dict, attrs: dict | None = None) -> "ParticleSet":
+        """A set of arrays known to fit ``schema`` (every field, one length, the schema's dtypes and shapes:
+        a :class:`~dampm_kratos.particles.store.ParticleStore`'s views), taken without checks or copies."""
+        self = object.__new__(cls)
+        self.schema, self._arrays, self.attrs = schema, arrays, dict(attrs or {})
+        return self
+
     # --- access -------------------------------------------------------------------------------
     def __len__(self) -> int:
         return len(self._arrays["id"])

@@ -48,7 +48,7 @@ class ParticleStore:
     def view(self) -> ParticleSet:
         """The particles as a :class:`ParticleSet` of views (valid until the next removal or arrival)."""
         if self._view is None:
-            self._view = ParticleSet(self.schema, {k: a[: self.n] for k, a in self._a.items()}, self.attrs)
+            self._view = ParticleSet.of_checked(self.schema, {k: a[: self.n] for k, a in self._a.items()}, self.attrs)
         return self._view
 
     def extra(self, name: str) -> np.ndarray:
@@ -94,6 +94,21 @@ class ParticleStore:
             a[self.n: self.n + k] = arrays[name]
         for a in self._x.values():
             a[self.n: self.n + k] = 0
+        self.n += k
+        self._view = None
+
+    def duplicate(self, index):
+        """Append copies of the rows ``index`` (indices below ``n``) of every field and work array, in that
+        order (the second halves of split columns, which the caller then changes in place)."""
+        k = len(index)
+        if not k:
+            return
+        if self.n + k > self.capacity:
+            self._grow(int((self.n + k) * (1 + SPARE)))
+        n = self.n
+        for d in (self._a, self._x):
+            for a in d.values():
+                a[:n].take(index, axis=0, out=a[n: n + k])
         self.n += k
         self._view = None
 
