@@ -64,6 +64,7 @@ class RunFolder:
         self._created_dir = False
         self._lock_existed = False
         self._lock_before = ""
+        self._ours = {}             # rel path -> (inode, size, mtime) of files found to carry the toolkit's marker
 
     # --- lock ----------------------------------------------------------------------------------------
     def acquire(self):
@@ -133,6 +134,23 @@ class RunFolder:
                              fix="this file was not written by dampm run: move it, or choose another --out")
         return doc
 
+    def _is_ours(self, rel) -> bool:
+        """Whether the file ``rel`` carries the toolkit's marker (:func:`toolkit_file`); a file found so is
+        not opened again while it is unchanged (a new run with --overwrite checks the old run's files when
+        it claims the folder and again when it clears them)."""
+        p = self.path / rel
+        try:
+            st = p.stat()
+        except OSError:
+            return False
+        key = (st.st_ino, st.st_size, st.st_mtime_ns)
+        if self._ours.get(rel) == key:
+            return True
+        ours = toolkit_file(p)
+        if ours:
+            self._ours[rel] = key
+        return ours
+
     def _legacy_files(self) -> list[str]:
         out = []
         for sub in ("", "snapshots", "checkpoints"):
@@ -196,7 +214,7 @@ class RunFolder:
                                                     "or give another --out folder")
         if old is not None:
             listed = set((old.get("files") or []) + (old.get("checkpoints") or []) + (old.get("superseded") or []))
-            foreign = [r for r in sorted(listed) if (self.path / r).is_file() and not toolkit_file(self.path / r)]
+            foreign = [r for r in sorted(listed) if (self.path / r).is_file() and not self._is_ours(r)]
             if foreign:
                 raise InputError(f"{len(foreign)} file(s) listed by the old run were replaced by files dampm-kratos "
                                  f"did not write: {', '.join(foreign[:5])}", file=self.path / foreign[0],
@@ -208,7 +226,7 @@ class RunFolder:
         listed = list(dict.fromkeys((old.get("files") or []) + (old.get("checkpoints") or []) +
                                     (old.get("superseded") or [])))
         present = [r for r in listed if (self.path / r).is_file()]
-        foreign = [r for r in present if not toolkit_file(self.path / r)]
+        foreign = [r for r in present if not self._is_ours(r)]
         if foreign:
             raise InputError(f"{len(foreign)} file(s) listed by the old run were replaced by files dampm-kratos did "
                              f"not write: {', '.join(foreign[:5])}", file=self.path / foreign[0], field="--overwrite",

@@ -108,9 +108,15 @@ def _canvas(terrain, extent, size):
     if np.ptp(terrain.z) < 1e-9:
         shade = np.full((h, w), 0.85)
     else:
-        shade = 0.35 + 0.6 * hillshade(terrain.z, terrain.dx, terrain.dy)[jj[:, None], ii[None, :]]
-    return {"px": px, "w": w, "h": h, "x0": x0, "y1": y1, "ii": ii, "jj": jj,
-            "img": np.repeat(shade[:, :, None], 3, axis=2)}
+        # the hillshade of the nodes the window shows and one more on each side: the central differences
+        # there are those of the whole DTM
+        j0, j1 = max(int(jj.min()) - 1, 0), min(int(jj.max()) + 2, terrain.ny)
+        i0, i1 = max(int(ii.min()) - 1, 0), min(int(ii.max()) + 2, terrain.nx)
+        hs = hillshade(terrain.z[j0:j1, i0:i1], terrain.dx, terrain.dy)
+        shade = 0.35 + 0.6 * hs[(jj - j0)[:, None], (ii - i0)[None, :]]
+    img = np.repeat(shade[:, :, None], 3, axis=2)
+    return {"px": px, "w": w, "h": h, "x0": x0, "y1": y1, "ii": ii, "jj": jj, "img": img,
+            "rgb": (img * 255 + 0.5).astype(np.uint8)}
 
 
 def _bar(h, vmin, vmax, unit, cmap):
@@ -205,11 +211,14 @@ def particles_preview(terrain, pos, values, *, polygon=None, extent=None, size=8
 def field_map(terrain, field, shown, *, extent=None, size=800, cmap="viridis", unit="", canvas=None):
     """A map (uint8 RGB, row 0 at the north) of a nodal field on the terrain grid where ``shown``
     (shape (ny, nx), bool), over the hillshade elsewhere, with its colour bar; returns it and the range."""
+    from .colormaps import lut
     c = canvas if canvas is not None else _canvas(terrain, extent, size)
-    jj, ii, img = c["jj"], c["ii"], c["img"]
+    jj, ii = c["jj"], c["ii"]
     vals = field[jj[:, None], ii[None, :]]
     mask = shown[jj[:, None], ii[None, :]]
     vmin, vmax, span = _range(field[shown]) if shown.any() else (0.0, 1.0, 1.0)
-    img = np.where(mask[:, :, None], colours((vals - vmin) / span, cmap), img)
-    rgb = (img * 255 + 0.5).astype(np.uint8)
+    # composed in uint8: the table's entries where shown (what colours() / 255 * 255 rounds back to), the
+    # background's pixels elsewhere
+    k = np.clip(np.rint((vals - vmin) / span * 255), 0, 255).astype(np.int64)
+    rgb = np.where(mask[:, :, None], lut(cmap)[k], c["rgb"])
     return np.concatenate([rgb, _bar(c["h"], vmin, vmax, unit, cmap)], axis=1), (vmin, vmax)

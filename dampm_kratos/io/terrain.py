@@ -348,7 +348,8 @@ def write_geotiff(path, terrain: Terrain, field: np.ndarray, *, nodata: float | 
         raise ValueError(f"field shape {field.shape} != terrain shape {terrain.shape}")
     with atomic_path(path) as tmp:
         with rasterio.open(tmp, "w", driver="GTiff", width=terrain.nx, height=terrain.ny, count=1, dtype="float64",
-                           crs=terrain.crs, transform=terrain.transform, nodata=nodata, compress="deflate") as dst:
+                           crs=terrain.crs, transform=terrain.transform, nodata=nodata, compress="deflate",
+                           zlevel=1) as dst:      # the fastest deflate: the rasters are mostly constant
             dst.write(field[::-1], 1)
             from .provenance import software
             dst.update_tags(TIFFTAG_SOFTWARE=software())
