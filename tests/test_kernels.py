@@ -19,6 +19,13 @@ SEEDS = [0, 1, 2, 3]
 RTOL = 1e-12
 
 
+@pytest.fixture(autouse=True)
+def _compiled_at_every_size(monkeypatch):
+    """The dispatchers take the compiled kernels here at every size (small sets take the numpy paths,
+    kernels.columns.COMPILED_MIN): these tests compare the compiled kernels with the references."""
+    monkeypatch.setattr(kc, "COMPILED_MIN", 0)
+
+
 def _grid(rng, ny=None, nx=None):
     """A random nodal field on a grid with rectangular cells and an arbitrary origin."""
     ny = ny or int(rng.integers(2, 40))

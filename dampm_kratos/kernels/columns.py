@@ -11,6 +11,13 @@ import numpy as np
 from .interp import use_compiled
 
 GRAVITY = 9.81  #: standard gravity used by the generator and the solver [m/s²]
+#: fewer columns (lattice cells) than this are filled by the numpy paths even where numba is loaded: they are
+#: the compiled kernels bit for bit, and loading a kernel from the cache (~15 ms) costs more than they do there
+COMPILED_MIN = 1 << 20
+
+
+def _compiled(n: int) -> bool:
+    return use_compiled() and n >= COMPILED_MIN
 
 
 def lattice_positions_reference(mask, xmin, ymax, s, out):
@@ -137,8 +144,9 @@ def lattice_columns_numpy(mask, xmin, ymax, s, field, gx0, gy0, gdx, gdy, interp
 
 def lattice_columns(mask, xmin, ymax, s, field, gx0, gy0, gdx, gdy, interpolate, pos, area, height):
     """:func:`lattice_columns_reference` in one pass over the lattice: compiled when
-    :func:`~dampm_kratos.kernels.interp.use_compiled`, else :func:`lattice_columns_numpy`."""
-    if not use_compiled():
+    :func:`~dampm_kratos.kernels.interp.use_compiled` and the lattice has at least :data:`COMPILED_MIN` cells,
+    else :func:`lattice_columns_numpy` (the same numbers)."""
+    if not _compiled(np.size(mask)):
         return lattice_columns_numpy(mask, xmin, ymax, s, field, gx0, gy0, gdx, gdy, interpolate, pos, area, height)
     from .columns_compiled import _lattice_columns
     _lattice_columns(np.ascontiguousarray(mask), float(xmin), float(ymax), float(s),
@@ -167,9 +175,9 @@ def column_state_numpy(height, area, density, k_earth, g, mass, volume, stress, 
 
 
 def column_state(height, area, density, k_earth, g, mass, volume, stress, ids, id0=0, material=None, material_id=0):
-    """:func:`column_state_reference`, compiled (one pass) when :func:`~dampm_kratos.kernels.interp.use_compiled`,
-    else :func:`column_state_numpy`."""
-    if not use_compiled():
+    """:func:`column_state_reference`, compiled (one pass) when :func:`~dampm_kratos.kernels.interp.use_compiled`
+    and there are at least :data:`COMPILED_MIN` columns, else :func:`column_state_numpy` (the same numbers)."""
+    if not _compiled(len(height)):
         return column_state_numpy(height, area, density, k_earth, g, mass, volume, stress, ids, id0, material,
                                   material_id)
     from .columns_compiled import _column_state

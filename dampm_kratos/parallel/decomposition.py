@@ -25,6 +25,9 @@ from __future__ import annotations
 
 import numpy as np
 
+#: types of the values a step reduces, known to be scalars without asking numpy (the one-rank reduction)
+_SCALARS = (float, int, np.float64, np.int64)
+
 #: halo width in nodes on each side of a strip (covers the 3 x 3 stencil of quadratic B-splines)
 HALO = 2
 
@@ -164,7 +167,8 @@ class SerialDecomposition(Decomposition):
 
     def allreduce_fields(self, fields, op="sum"):
         # one rank: the values themselves, as the packed reduction would give them (floats, float64 arrays)
-        return {k: float(v) if np.ndim(v) == 0 else np.array(v, dtype=np.float64).ravel() for k, v in fields.items()}
+        return {k: float(v) if type(v) in _SCALARS or np.ndim(v) == 0 else np.array(v, dtype=np.float64).ravel()
+                for k, v in fields.items()}
 
     def bcast(self, obj, root=0):
         return obj
