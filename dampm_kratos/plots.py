@@ -15,12 +15,13 @@ def particles_figure(path, terrain, parts, polygon=None, *, title="", margin=0.1
     the image's pixels and coloured by its thickness (mean per pixel), with the colour range; drawn with numpy
     alone (:mod:`dampm_kratos.io.png`), so it costs less than the sampling of the particles it shows."""
     from .io.png import particles_preview, write_png
-    from .particles.particleset import columnwise_extremes
     pos = parts["position"]
     n = len(parts)
     fx0, fy0, fx1, fy1 = terrain.footprint
     if n:
-        bx0, by0, bx1, by1 = columnwise_extremes(pos)
+        # column by column: pos.min(axis=0) of an (n, 2) array takes ~20 times as long
+        bx0, by0, bx1, by1 = (float(pos[:, 0].min()), float(pos[:, 1].min()), float(pos[:, 0].max()),
+                              float(pos[:, 1].max()))
         w = max(bx1 - bx0, by1 - by0, 1e-9)
         ext = (max(fx0, bx0 - margin * w), max(fy0, by0 - margin * w), min(fx1, bx1 + margin * w),
                min(fy1, by1 + margin * w))
