@@ -78,6 +78,10 @@ def write_png(path, rgb, text: dict | None = None):
     return path
 
 
+#: the release boundary's colour (crimson) in uint8, rounded as the float images are
+_BOUNDARY = (np.array([0.86, 0.08, 0.24]) * 255 + 0.5).astype(np.uint8)
+
+
 def _draw_text(img, text, x, y, scale=2, color=(0, 0, 0)):
     """Draw ``text`` (characters of :data:`_GLYPHS`) with its top-left corner at pixel (x, y)."""
     for ch in text:
@@ -187,8 +191,10 @@ def particles_preview(terrain, pos, values, *, polygon=None, extent=None, size=8
     vmin, vmax, span = _range(values)
     mean = np.zeros(w * h)
     mean[hit] = total[hit] / count[hit]
-    colour = colours((mean - vmin) / span, cmap).reshape(h, w, 3)
-    img = np.where(hit.reshape(h, w)[:, :, None], colour, img)
+    # composed in uint8 (as field_map): the table's entries where particles are, the background elsewhere
+    from .colormaps import lut
+    k = np.clip(np.rint((mean - vmin) / span * 255), 0, 255).astype(np.int64).reshape(h, w)
+    img = np.where(hit.reshape(h, w)[:, :, None], lut(cmap)[k], c["rgb"])
     if polygon is not None:
         import shapely
         for part in shapely.get_parts(polygon):
@@ -203,9 +209,8 @@ def particles_preview(terrain, pos, values, *, polygon=None, extent=None, size=8
                 bi = np.floor((p[:, 0] - x0) / px).astype(np.int64)
                 bj = np.floor((y1 - p[:, 1]) / px).astype(np.int64)
                 m = (bi >= 0) & (bi < w) & (bj >= 0) & (bj < h)
-                img[bj[m], bi[m]] = (0.86, 0.08, 0.24)
-    rgb = (img * 255 + 0.5).astype(np.uint8)
-    return np.concatenate([rgb, _bar(h, vmin, vmax, unit, cmap)], axis=1), (vmin, vmax)
+                img[bj[m], bi[m]] = _BOUNDARY
+    return np.concatenate([img, _bar(h, vmin, vmax, unit, cmap)], axis=1), (vmin, vmax)
 
 
 def field_map(terrain, field, shown, *, extent=None, size=800, cmap="viridis", unit="", canvas=None):
