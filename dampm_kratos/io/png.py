@@ -219,11 +219,12 @@ def field_map(terrain, field, shown, *, extent=None, size=800, cmap="viridis", u
     from .colormaps import lut
     c = canvas if canvas is not None else _canvas(terrain, extent, size)
     jj, ii = c["jj"], c["ii"]
-    vals = field[jj[:, None], ii[None, :]]
-    mask = shown[jj[:, None], ii[None, :]]
     vmin, vmax, span = _range(field[shown]) if shown.any() else (0.0, 1.0, 1.0)
-    # composed in uint8: the table's entries where shown (what colours() / 255 * 255 rounds back to), the
-    # background's pixels elsewhere
-    k = np.clip(np.rint((vals - vmin) / span * 255), 0, 255).astype(np.int64)
-    rgb = np.where(mask[:, :, None], lut(cmap)[k], c["rgb"])
+    # the colour index and the mask on the nodes the window shows (fewer than its pixels), then each pixel's
+    # nearest node's; composed in uint8: the table's entries where shown (what colours() / 255 * 255 rounds
+    # back to), the background's pixels elsewhere
+    j0, j1, i0, i1 = int(jj.min()), int(jj.max()) + 1, int(ii.min()), int(ii.max()) + 1
+    k = np.clip(np.rint((field[j0:j1, i0:i1] - vmin) / span * 255), 0, 255).astype(np.intp)
+    k = np.where(shown[j0:j1, i0:i1], k, -1)[(jj - j0)[:, None], (ii - i0)[None, :]]
+    rgb = np.where((k >= 0)[:, :, None], lut(cmap)[np.maximum(k, 0)], c["rgb"])
     return np.concatenate([rgb, _bar(c["h"], vmin, vmax, unit, cmap)], axis=1), (vmin, vmax)
