@@ -509,13 +509,14 @@ def integrate_polygon(f, polygon, h: float) -> float:
         corners_dn = [np.stack([idn + 1, jdn], -1), np.stack([idn, jdn + 1], -1), np.stack([idn + 1, jdn + 1], -1)]
         v0, e1, e2 = p[0], (p[1] - p[0]) / k, (p[2] - p[0]) / k
         area = 0.5 * abs(e1[0] * e2[1] - e1[1] * e2[0])
+        L = _DUNAVANT5[:, :3, None, None]
         for cs in (corners, corners_dn):
             a, b, c = (v0 + q[:, :1] * e1 + q[:, 1:2] * e2 for q in cs)
-            for l1, l2, l3, w in _DUNAVANT5:
-                # the points of every triangle are evaluated together (one call of f per 10^6 points)
-                xs.append(l1 * a + l2 * b + l3 * c)
-                ws.append(np.full(len(a), w * area))
-                held += len(a)
+            # every rule point of every sub-triangle at once, rule point by rule point (the order of the
+            # sums below); the points of every triangle are evaluated together (one call of f per 10^6 points)
+            xs.append((L[:, 0] * a + L[:, 1] * b + L[:, 2] * c).reshape(-1, 2))
+            ws.append(np.repeat(_DUNAVANT5[:, 3] * area, len(a)))
+            held += len(_DUNAVANT5) * len(a)
         if held >= 1 << 20:
             flush()
     flush()
