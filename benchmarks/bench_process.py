@@ -258,7 +258,23 @@ def main(argv=None):
     text = section(r)
     print(text)
     if not a.quick:
-        update_results_md(HERE / "RESULTS.md", text, "## Whole processes")
+        update_results_md(HERE / "RESULTS.md", text + _notes(HERE / "RESULTS.md"), "## Whole processes")
+
+
+def _notes(path) -> str:
+    """The hand-written notes under the section's table in RESULTS.md (the lines after its raw-data line),
+    carried over into the regenerated section."""
+    if not path.exists():
+        return ""
+    text = path.read_text()
+    head = "## Whole processes"
+    if head not in text:
+        return ""
+    start = text.index(head)
+    nxt = text.find("\n## ", start + len(head))
+    lines = text[start:nxt if nxt >= 0 else len(text)].rstrip().splitlines()
+    raw = [k for k, ln in enumerate(lines) if ln.startswith("- raw data:")]
+    return "\n".join(lines[raw[0] + 1:]) + "\n" if raw and raw[0] + 1 < len(lines) else ""
 
 
 if __name__ == "__main__":

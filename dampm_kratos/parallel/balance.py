@@ -189,8 +189,3 @@ class StripBalancer:
             sums = self.dec.allreduce_fields(fields, "sum")
         self.leaving = int(sums["leaving"])
         return sums
-
-    def count_cells(self, hist, cells, sign: int):
-        """Add (``sign = 1``) or remove (``-1``) particles at ``cells`` to G2P's histogram (splits)."""
-        if len(hist) > 1:
-            np.add.at(hist, np.minimum(cells, len(hist) - 1), sign)
