@@ -47,6 +47,32 @@ RELEASE = ('{"type": "FeatureCollection", "crs": {"type": "name", "properties": 
            '[[[6, 11], [14, 11], [14, 19], [6, 19], [6, 11]]]}}]}')
 
 
+def _kernels_the_tiny_case_skips():
+    """Call the kernels the tiny chain may not reach, with the argument types the commands use: the column
+    splits (its columns may never grow long) and the compiled lattice and column state (sets of fewer
+    than ``kernels.columns.COMPILED_MIN`` columns take the numpy paths)."""
+    import numpy as np
+    from .kernels import columns, mpm
+    from .kernels.columns_compiled import _column_state, _lattice_columns
+    n = 4
+    pos = np.full((n, 2), 2.5)
+    fp = np.full((n, 4), 0.1, np.float32)
+    ids = np.arange(n, dtype=np.int64)
+    idx = np.arange(n, dtype=np.int64)
+    valid = np.ones((4, 4), bool)
+    geo = dict(x0=0.0, y0=0.0, dx=1.0, dy=1.0)
+    k = mpm.split_plan(idx, pos, fp, ids, valid, nx=5, ny=5, edge=1, max_levels=2, **geo)
+    both = np.concatenate([np.arange(n), idx[:k]])
+    mpm.split_apply(idx[:k], n, pos[both], fp[both], ids[both], np.ones(n + k), np.ones(n + k), np.ones(n + k),
+                    np.zeros(n + k, np.uint8), np.zeros(n + k, np.int64), np.zeros(1, np.int64), axis=0,
+                    own_lo=-(2 ** 62), own_hi=2 ** 62, **geo)
+    mask = np.ones((2, 2), np.uint8)
+    out = (np.empty((n, 2)), np.empty(n), np.empty(n))
+    _lattice_columns(mask, 0.0, 2.0, 1.0, np.zeros((3, 3)), 0.0, 0.0, 1.0, 1.0, True, *out)
+    _column_state(out[2], out[1], 1000.0, 1.0, columns.GRAVITY, np.empty(n), np.empty(n), np.empty((n, 3)),
+                  np.empty(n, np.int64), 0, np.empty(n, np.int32), 0)
+
+
 def main(argv=None) -> int:
     from .chain import Chain
     from .config.chain import ChainCase
@@ -60,6 +86,7 @@ def main(argv=None) -> int:
                                                 ("quadratic", "particles"), ("linear", "particles"))):
             case = ChainCase.load(case_file, [f'solver.shape="{shape}"', f'solver.thickness="{thickness}"'])
             Chain(case, Path(tmp) / f"out{k}", stages=None if k == 0 else ["run"]).run()
+        _kernels_the_tiny_case_skips()
     print(f"dampm-kratos: numba kernels compiled and cached in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
     return 0
 
