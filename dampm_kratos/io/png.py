@@ -178,11 +178,14 @@ def particles_preview(terrain, pos, values, *, polygon=None, extent=None, size=8
         np.subtract(y1, pos[b0:b1, 1], out=fj)
         fj /= px
         np.floor(fj, out=fj)
-        ok = (fi >= 0) & (fi < w) & (fj >= 0) & (fj < h)
+        # the window is the particles' extent with a margin: a block lies wholly inside it but for rare
+        # particles on a clipped edge (four reductions instead of a mask of every particle)
+        inside = fi.min() >= 0 and fi.max() < w and fj.min() >= 0 and fj.max() < h
+        ok = None if inside else (fi >= 0) & (fi < w) & (fj >= 0) & (fj < h)
         fj *= w
         fj += fi                     # the flat pixel index, exact in float64
         wts = values[b0:b1]
-        if not ok.all():
+        if ok is not None:
             fj, wts = fj[ok], wts[ok]
         flat = fj.astype(np.int64)
         count += np.bincount(flat, minlength=w * h)
