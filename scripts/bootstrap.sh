@@ -18,6 +18,9 @@ if [ ! -f "$stamp" ]; then
   # compile the numba kernels into their on-disk cache now, so that the first dampm command does not
   # (about 10-20 s once; README "First run")
   .venv/bin/python -m dampm_kratos.warmup
+  # the package's bytecode too: an editable install writes none, and where PYTHONDONTWRITEBYTECODE is set
+  # every command would compile its ~50 modules from source again (0.1 s per process)
+  .venv/bin/python -m compileall -q dampm_kratos
   rm -f .venv/.installed-*
   touch "$stamp"
 fi
