@@ -13,7 +13,8 @@ of this shared machine; medians reported:
 3. snapshots at 10⁶ particles (in-process): the cost of one VTU snapshot against one solver step, and the
    steps between two snapshots of the case at ``outputs.snapshot_interval``;
 4. a small case as AvaFrame users run it: avaAlr (``cases/alr_runout``) at 10⁴ particles to t = 20 s as a
-   whole process with a warm cache; in process, the time per step at 10³, 3·10³ and 10⁴ particles, whose
+   whole process with a warm cache; in process, the time per step at 10³, 3·10³ and 10⁴ particles (one
+   solver per size in one process, their steps in rotated rounds: each size sees the same load), whose
    intercept is the step's fixed cost;
 5. the first run's compile time: the same small ``dampm run`` with an empty numba cache
    (``NUMBA_CACHE_DIR`` a fresh folder) against a warm one, and ``python -m dampm_kratos.warmup``.
@@ -136,23 +137,40 @@ print(json.dumps({"n": len(s.p), "step": step, "snapshot": sorted(snaps)[1], "dt
 '''
 
 STEPS = r'''
-import json, sys, time
+import json, statistics, sys, time
 from dampm_kratos.config.run import RunCase
 from dampm_kratos.dampm.rheology import Physics
 from dampm_kratos.dampm.run import _initial_particles
 from dampm_kratos.dampm.solver import Solver
-out = {}
-for n in [int(v) for v in sys.argv[1:]]:
+# one solver per size in this one process, warmed, then rounds of a few steps per size in turn (rotated), so
+# that every size sees the same load of this shared machine; per size the median of its rounds' step times
+sizes = [int(v) for v in sys.argv[1:]]
+solvers = {}
+for n in sizes:
     case = RunCase.load("cases/alr_runout/case.toml", [f"particles.n={n}"])
     terrain, parts, _, rho = _initial_particles(case, 0)
     s = Solver(terrain, parts, Physics.from_case(case, rho))
     for _ in range(50):
         s.advance()
-    t0 = time.perf_counter(); k = 0; ps = 0
-    while time.perf_counter() - t0 < 2.0:
-        ps += len(s.p); s.advance(); k += 1
-    dt = time.perf_counter() - t0
-    out[n] = {"particles": ps / k, "step": dt / k, "rate": ps / dt}
+    solvers[n] = s
+rounds, block = 40, 10
+times = {n: [] for n in sizes}
+counts = {n: [] for n in sizes}
+for r in range(rounds):
+    for n in sizes[r % len(sizes):] + sizes[:r % len(sizes)]:
+        s = solvers[n]
+        ps = 0
+        t0 = time.perf_counter()
+        for _ in range(block):
+            ps += len(s.p)
+            s.advance()
+        times[n].append((time.perf_counter() - t0) / block)
+        counts[n].append(ps / block)
+out = {}
+for n in sizes:
+    step = statistics.median(times[n])
+    particles = statistics.mean(counts[n])
+    out[n] = {"particles": particles, "step": step, "rate": particles / step}
 print(json.dumps(out))
 '''
 
