@@ -118,7 +118,7 @@ def lattice_columns_numpy(mask, xmin, ymax, s, field, gx0, gy0, gdx, gdy, interp
             ty = fy - j
         if 2 * k >= m.size:             # dense: the block's rows whole, then the mask's cells
             full = k == m.size
-            if full:
+            if full and pos.flags.c_contiguous:     # a view of the block's rows (reshape copies otherwise)
                 blk = pos[out].reshape(r1 - r0, cols, 2)
                 blk[:, :, 0] = x[None, :]
                 blk[:, :, 1] = y[:, None]
