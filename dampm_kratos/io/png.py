@@ -78,6 +78,10 @@ def write_png(path, rgb, text: dict | None = None):
     return path
 
 
+#: the release boundary's colour (crimson) in uint8, rounded as the float images are
+_BOUNDARY = (np.array([0.86, 0.08, 0.24]) * 255 + 0.5).astype(np.uint8)
+
+
 def _draw_text(img, text, x, y, scale=2, color=(0, 0, 0)):
     """Draw ``text`` (characters of :data:`_GLYPHS`) with its top-left corner at pixel (x, y)."""
     for ch in text:
@@ -108,9 +112,15 @@ def _canvas(terrain, extent, size):
     if np.ptp(terrain.z) < 1e-9:
         shade = np.full((h, w), 0.85)
     else:
-        shade = 0.35 + 0.6 * hillshade(terrain.z, terrain.dx, terrain.dy)[jj[:, None], ii[None, :]]
-    return {"px": px, "w": w, "h": h, "x0": x0, "y1": y1, "ii": ii, "jj": jj,
-            "img": np.repeat(shade[:, :, None], 3, axis=2)}
+        # the hillshade of the nodes the window shows and one more on each side: the central differences
+        # there are those of the whole DTM
+        j0, j1 = max(int(jj.min()) - 1, 0), min(int(jj.max()) + 2, terrain.ny)
+        i0, i1 = max(int(ii.min()) - 1, 0), min(int(ii.max()) + 2, terrain.nx)
+        hs = hillshade(terrain.z[j0:j1, i0:i1], terrain.dx, terrain.dy)
+        shade = 0.35 + 0.6 * hs[(jj - j0)[:, None], (ii - i0)[None, :]]
+    img = np.repeat(shade[:, :, None], 3, axis=2)
+    return {"px": px, "w": w, "h": h, "x0": x0, "y1": y1, "ii": ii, "jj": jj, "img": img,
+            "rgb": (img * 255 + 0.5).astype(np.uint8)}
 
 
 def _bar(h, vmin, vmax, unit, cmap):
@@ -153,18 +163,41 @@ def particles_preview(terrain, pos, values, *, polygon=None, extent=None, size=8
     """
     c = _canvas(terrain, extent, size)
     px, w, h, x0, y1, img = c["px"], c["w"], c["h"], c["x0"], c["y1"], c["img"]
-    ci = np.floor((pos[:, 0] - x0) / px).astype(np.int64)
-    cj = np.floor((y1 - pos[:, 1]) / px).astype(np.int64)
-    ok = (ci >= 0) & (ci < w) & (cj >= 0) & (cj < h)
-    flat = cj[ok] * w + ci[ok]
-    count = np.bincount(flat, minlength=w * h)
-    total = np.bincount(flat, weights=values[ok], minlength=w * h)
+    count = np.zeros(w * h, np.int64)
+    total = np.zeros(w * h)
+    values = np.asarray(values, dtype=np.float64)
+    # the pixel of each particle, by blocks through reused buffers (no fresh pages for millions of particles)
+    block = min(len(pos), 1 << 18)
+    ci, cj = np.empty(block), np.empty(block)
+    for b0 in range(0, len(pos), block):
+        b1 = min(len(pos), b0 + block)
+        fi, fj = ci[:b1 - b0], cj[:b1 - b0]
+        np.subtract(pos[b0:b1, 0], x0, out=fi)
+        fi /= px
+        np.floor(fi, out=fi)
+        np.subtract(y1, pos[b0:b1, 1], out=fj)
+        fj /= px
+        np.floor(fj, out=fj)
+        # the window is the particles' extent with a margin: a block lies wholly inside it but for rare
+        # particles on a clipped edge (four reductions instead of a mask of every particle)
+        inside = fi.min() >= 0 and fi.max() < w and fj.min() >= 0 and fj.max() < h
+        ok = None if inside else (fi >= 0) & (fi < w) & (fj >= 0) & (fj < h)
+        fj *= w
+        fj += fi                     # the flat pixel index, exact in float64
+        wts = values[b0:b1]
+        if ok is not None:
+            fj, wts = fj[ok], wts[ok]
+        flat = fj.astype(np.int64)
+        count += np.bincount(flat, minlength=w * h)
+        total += np.bincount(flat, weights=wts, minlength=w * h)
     hit = count > 0
     vmin, vmax, span = _range(values)
     mean = np.zeros(w * h)
     mean[hit] = total[hit] / count[hit]
-    colour = colours((mean - vmin) / span, cmap).reshape(h, w, 3)
-    img = np.where(hit.reshape(h, w)[:, :, None], colour, img)
+    # composed in uint8 (as field_map): the table's entries where particles are, the background elsewhere
+    from .colormaps import lut
+    k = np.clip(np.rint((mean - vmin) / span * 255), 0, 255).astype(np.int64).reshape(h, w)
+    img = np.where(hit.reshape(h, w)[:, :, None], lut(cmap)[k], c["rgb"])
     if polygon is not None:
         import shapely
         for part in shapely.get_parts(polygon):
@@ -179,19 +212,22 @@ def particles_preview(terrain, pos, values, *, polygon=None, extent=None, size=8
                 bi = np.floor((p[:, 0] - x0) / px).astype(np.int64)
                 bj = np.floor((y1 - p[:, 1]) / px).astype(np.int64)
                 m = (bi >= 0) & (bi < w) & (bj >= 0) & (bj < h)
-                img[bj[m], bi[m]] = (0.86, 0.08, 0.24)
-    rgb = (img * 255 + 0.5).astype(np.uint8)
-    return np.concatenate([rgb, _bar(h, vmin, vmax, unit, cmap)], axis=1), (vmin, vmax)
+                img[bj[m], bi[m]] = _BOUNDARY
+    return np.concatenate([img, _bar(h, vmin, vmax, unit, cmap)], axis=1), (vmin, vmax)
 
 
 def field_map(terrain, field, shown, *, extent=None, size=800, cmap="viridis", unit="", canvas=None):
     """A map (uint8 RGB, row 0 at the north) of a nodal field on the terrain grid where ``shown``
     (shape (ny, nx), bool), over the hillshade elsewhere, with its colour bar; returns it and the range."""
+    from .colormaps import lut
     c = canvas if canvas is not None else _canvas(terrain, extent, size)
-    jj, ii, img = c["jj"], c["ii"], c["img"]
-    vals = field[jj[:, None], ii[None, :]]
-    mask = shown[jj[:, None], ii[None, :]]
+    jj, ii = c["jj"], c["ii"]
     vmin, vmax, span = _range(field[shown]) if shown.any() else (0.0, 1.0, 1.0)
-    img = np.where(mask[:, :, None], colours((vals - vmin) / span, cmap), img)
-    rgb = (img * 255 + 0.5).astype(np.uint8)
+    # the colour index and the mask on the nodes the window shows (fewer than its pixels), then each pixel's
+    # nearest node's; composed in uint8: the table's entries where shown (what colours() / 255 * 255 rounds
+    # back to), the background's pixels elsewhere
+    j0, j1, i0, i1 = int(jj.min()), int(jj.max()) + 1, int(ii.min()), int(ii.max()) + 1
+    k = np.clip(np.rint((field[j0:j1, i0:i1] - vmin) / span * 255), 0, 255).astype(np.intp)
+    k = np.where(shown[j0:j1, i0:i1], k, -1)[(jj - j0)[:, None], (ii - i0)[None, :]]
+    rgb = np.where((k >= 0)[:, :, None], lut(cmap)[np.maximum(k, 0)], c["rgb"])
     return np.concatenate([rgb, _bar(c["h"], vmin, vmax, unit, cmap)], axis=1), (vmin, vmax)
