@@ -13,8 +13,16 @@ import numpy as np
 def particles_figure(path, terrain, parts, polygon=None, *, title="", margin=0.15):
     """The particles' preview map (paper, Figures 4, 7, 9): hillshade of Ω, ∂Ψ, and every particle binned onto
     the image's pixels and coloured by its thickness (mean per pixel), with the colour range; drawn with numpy
-    alone (:mod:`dampm_kratos.io.png`), so it costs less than the sampling of the particles it shows."""
-    from .io.png import particles_preview, write_png
+    alone (:mod:`dampm_kratos.io.png`), so it costs less than the sampling of the particles it shows. Written
+    atomically; returns ``path``."""
+    from .io.png import write_png_bytes
+    return write_png_bytes(path, particles_figure_bytes(terrain, parts, polygon, title=title, margin=margin))
+
+
+def particles_figure_bytes(terrain, parts, polygon=None, *, title="", margin=0.15) -> bytes:
+    """:func:`particles_figure`'s PNG file as bytes (drawn and encoded, not written)."""
+    from .io.png import encode_png, particles_preview
+    from .io.provenance import software
     pos = parts["position"]
     n = len(parts)
     fx0, fy0, fx1, fy1 = terrain.footprint
@@ -30,7 +38,7 @@ def particles_figure(path, terrain, parts, polygon=None, *, title="", margin=0.1
     rgb, (vmin, vmax) = particles_preview(terrain, pos, parts["thickness"], polygon=polygon, extent=ext)
     desc = (f"{n} particles coloured by their vertical thickness h (mean per pixel), {vmin:.6g} to {vmax:.6g} m; "
             f"red: the release boundary; map window {[round(float(v), 3) for v in ext]} (m, the terrain's CRS)")
-    return write_png(path, rgb, {"Title": title or "dampm particles", "Description": desc})
+    return encode_png(rgb, {"Software": software(), "Title": title or "dampm particles", "Description": desc})
 
 
 def peak_maps(folder, terrain, products, wet, *, margin=10):

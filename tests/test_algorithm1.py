@@ -135,6 +135,31 @@ def test_exact_volume_quadrature_matches_closed_form_on_the_full_box():
     assert integrate_polygon(gauss, disc, h=0.5) == pytest.approx(polar, rel=1e-6)
 
 
+
+def test_converged_quadrature_stops_early_for_a_smooth_integrand_and_refines_a_kinked_one():
+    import shapely
+    from dampm_kratos.io.release import integrate_polygon_converged
+    box = shapely.box(0.0, 0.0, 100.0, 100.0)
+    closed = 10000.0 + 2.0 * 150.0 * math.pi * math.erf(50.0 / math.sqrt(150.0)) ** 2
+    calls = []
+
+    def counted(x, y):
+        calls.append(len(x))
+        return gauss(x, y)
+    smooth = integrate_polygon_converged(counted, box, h_min=0.5)
+    assert smooth == pytest.approx(closed, rel=1e-13)
+    finest = integrate_polygon(gauss, box, h=0.5)
+    evaluated = sum(calls)
+    calls.clear()
+    integrate_polygon(counted, box, h=0.5)
+    assert evaluated < 0.1 * sum(calls)          # stopped well before the finest level
+    # a kink inside the cells never converges early: the finest level's value, as the fixed rule gives it
+
+    def kinked(x, y):
+        return 1.0 + np.abs(x - 50.3)
+    assert integrate_polygon_converged(kinked, box, h_min=0.5) == integrate_polygon(kinked, box, h=0.5)
+    assert finest == pytest.approx(closed, rel=1e-13)
+
 # --- (b) samplings -------------------------------------------------------------------------------------
 
 SAMPLINGS = ["lattice", "jitter", "halton", "sobol", "gradient"]

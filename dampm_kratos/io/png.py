@@ -71,7 +71,11 @@ def encode_png(rgb: np.ndarray, text: dict | None = None, level: int = 1) -> byt
 def write_png(path, rgb, text: dict | None = None):
     """Write ``rgb`` as a PNG (atomically), with the toolkit's ``Software`` marker and ``text`` chunks."""
     from .provenance import software
-    data = encode_png(rgb, {"Software": software(), **(text or {})})
+    return write_png_bytes(path, encode_png(rgb, {"Software": software(), **(text or {})}))
+
+
+def write_png_bytes(path, data: bytes):
+    """Write an encoded PNG file (:func:`encode_png`) at ``path``, atomically; returns ``path``."""
     with atomic_path(path, suffix=".png") as tmp:
         with open(tmp, "wb") as fh:
             fh.write(data)
