@@ -643,7 +643,10 @@ def update_peaks(grid, nodes, slope, thickness, speed, pressure, arrival, j0, i0
     ny, nx = grid.shape[0], grid.shape[1]
     for j in range(ny):
         for i in range(nx):
-            h = grid[j, i, 5] / cell_area
+            vol = grid[j, i, 5]
+            if vol <= 0.0:        # no material (most of a spread flow's box): neither peak nor arrival can change
+                continue
+            h = vol / cell_area
             J = j0 + j
             I = i0 + i
             if h > thickness[J, I]:
