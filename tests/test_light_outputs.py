@@ -57,3 +57,47 @@ def test_raw_vtu_round_trip(tmp_path, n):
         assert back[k].dtype == a.dtype
     from dampm_kratos.io.provenance import toolkit_file
     assert toolkit_file(tmp_path / "p.vtu")
+
+
+def _bump_case():
+    from dampm_kratos.config.cases import ParticlesCase
+    return ParticlesCase.from_dict({"terrain": {"expression": "0*x", "extent": [0, 0, 20, 20], "cell": 1.0},
+                                    "release": {"expression": "1 + 0*x"}, "particles": {"n": 400},
+                                    "outputs": {"formats": ["h5", "png"]}})
+
+
+def test_particles_preview_drawn_beside_the_hdf5_write_is_the_same_png(tmp_path):
+    from dampm_kratos.io.png import write_png_bytes
+    from dampm_kratos.pipeline import run_particles
+    from dampm_kratos.plots import particles_figure
+    case = _bump_case()
+    parts, report = run_particles(case, output=tmp_path / "p.h5", progress=lambda m: None)
+    assert [p.rsplit("/", 1)[-1] for p in report["written"]] == ["p.h5", "p.png"]
+    from dampm_kratos.io.release import build_release
+    from dampm_kratos.io.terrain import load_terrain
+    terrain = load_terrain(case.terrain, case.release)
+    zone = build_release(terrain, case.release)
+    particles_figure(tmp_path / "q.png", terrain, parts, zone.polygon, title=zone.source)
+    assert (tmp_path / "p.png").read_bytes() == (tmp_path / "q.png").read_bytes()
+    assert write_png_bytes(tmp_path / "r.png", b"x") == tmp_path / "r.png"
+
+
+def test_particles_errors_of_the_preview_and_of_the_write_reach_the_caller(tmp_path, monkeypatch):
+    import dampm_kratos.pipeline as pl
+    import dampm_kratos.plots as plots
+    case = _bump_case()
+
+    def broken_preview(*a, **k):
+        raise RuntimeError("preview failed")
+    monkeypatch.setattr(plots, "particles_figure_bytes", broken_preview)
+    with pytest.raises(RuntimeError, match="preview failed"):
+        pl.run_particles(case, output=tmp_path / "a.h5", progress=lambda m: None)
+    assert (tmp_path / "a.h5").exists() and not (tmp_path / "a.png").exists()   # the HDF5 file stands
+    monkeypatch.undo()
+
+    def broken_write(*a, **k):
+        raise OSError(28, "No space left on device")
+    monkeypatch.setattr(pl, "write_h5", broken_write)
+    with pytest.raises(OSError, match="No space"):
+        pl.run_particles(case, output=tmp_path / "b.h5", progress=lambda m: None)
+    assert not (tmp_path / "b.png").exists()          # no preview of a file that was not written
