@@ -11,32 +11,6 @@ from .io.terrain import load_terrain
 from .particles.generate import generate_columns
 
 
-class _Background:
-    """``fn(*args, **kw)`` in a thread, started at once; :meth:`result` waits and returns its value or raises
-    its exception in the caller's thread."""
-
-    def __init__(self, fn, *args, **kw):
-        import threading
-        self._value = self._error = None
-
-        def run():
-            try:
-                self._value = fn(*args, **kw)
-            except BaseException as exc:        # handed to the caller by result()
-                self._error = exc
-        self._thread = threading.Thread(target=run, name=f"dampm-{getattr(fn, '__name__', 'job')}", daemon=True)
-        self._thread.start()
-
-    def wait(self):
-        self._thread.join()
-
-    def result(self):
-        self._thread.join()
-        if self._error is not None:
-            raise self._error
-        return self._value
-
-
 def default_output(case) -> Path:
     if case.outputs.path is not None:
         return Path(case.outputs.path)
@@ -70,21 +44,27 @@ def run_particles(case, *, output=None, progress=print, formats=None):
              "overrides": case.overrides, "report": report,
              "density": case.particles.density, "terrain_path": str(terrain.path) if terrain.path else "generated"}
     written = []
-    preview = None
+    preview = pool = None
     if "png" in formats:
         # the preview is drawn and encoded while HDF5 writes (h5py leaves the GIL in its writes, the preview's
         # numpy and zlib calls do too), and written once the HDF5 file is: the same PNG, pixel for pixel, at
         # next to no cost on two cores
+        from concurrent.futures import ThreadPoolExecutor
         from .plots import particles_figure_bytes
-        preview = _Background(particles_figure_bytes, terrain, parts, zone.polygon, title=f"{zone.source}")
+        pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dampm-preview")
+        preview = pool.submit(particles_figure_bytes, terrain, parts, zone.polygon, title=f"{zone.source}")
     t0 = time.perf_counter()
     try:
         written.append(write_h5(out, parts, attrs, release=zone))  # HDF5 is the primary output, always written
     except BaseException:
-        if preview is not None:
-            preview.wait()                  # the HDF5 file's error is the one reported; no PNG is written
+        if pool is not None:
+            pool.shutdown(wait=True)        # the HDF5 file's error is the one reported; no PNG is written
         raise
     report["timings"]["write"] = time.perf_counter() - t0
+    if pool is not None:
+        t0 = time.perf_counter()
+        pool.shutdown(wait=True)            # the preview's error, if any, is raised when its PNG is written
+        report["timings"]["preview_wait"] = time.perf_counter() - t0
     if "csv" in formats:
         written.append(write_csv(out.with_suffix(".csv"), parts, case.outputs.float_format))
     if "json" in formats:
@@ -94,9 +74,7 @@ def run_particles(case, *, output=None, progress=print, formats=None):
         written.append(write_vtu(out.with_suffix(".vtu"), parts, z))
     if preview is not None:
         from .io.png import write_png_bytes
-        t0 = time.perf_counter()
         written.append(write_png_bytes(out.with_suffix(".png"), preview.result()))
-        report["timings"]["preview_wait"] = time.perf_counter() - t0
     e = report["errors"]
     if "volume_vs_exact" in e:
         line = (f"checks: volume {report['total_volume']:.6g} m³ vs exact {report['exact_volume']:.6g} m³ "

@@ -491,13 +491,13 @@ def integrate_polygon_converged(f, polygon, h_min: float, *, rtol: float = 1e-12
     """
     import shapely
     tris = shapely.get_parts(shapely.constrained_delaunay_triangles(polygon))
-    h = float(h_min) * 2 ** (levels - 1)
     prev = None
-    while True:
-        value = _integrate_triangles(f, tris, h)
-        if h <= h_min * (1 + 1e-12) or (prev is not None and abs(value - prev) <= rtol * abs(value)):
-            return value
-        prev, h = value, max(0.5 * h, float(h_min))
+    for k in range(levels - 1, -1, -1):          # h = 2^k h_min, down to h_min itself
+        value = _integrate_triangles(f, tris, float(h_min) * 2 ** k)
+        if prev is not None and abs(value - prev) <= rtol * abs(value):
+            break
+        prev = value
+    return value
 
 
 def integrate_polygon(f, polygon, h: float) -> float:
