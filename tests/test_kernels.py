@@ -226,3 +226,75 @@ def test_lattice_numpy_path_is_the_compiled_kernel_bit_for_bit(seed):
     kc.lattice_columns_numpy(mask, xmin, ymax, s, field, gx0, gy0, gdx, gdy, True, *b, block_rows=7)
     for x, y in zip(a, b):
         np.testing.assert_array_equal(x, y)
+
+
+# --- raster filters (kernels/filters.py): scipy.ndimage's results without its import -------------------------
+@pytest.mark.parametrize("shape,sigma", [((91, 47), (2.0, 2.0)), ((50, 7), (3.3, 0.4)), ((5, 40), (10.0, 1.5)),
+                                         ((30, 30), (0.0, 2.0)), ((12, 9), (0.2, 0.1))])
+def test_gaussian_smooth_is_scipys_gaussian_filter_bit_for_bit(shape, sigma):
+    from scipy.ndimage import gaussian_filter
+
+    from dampm_kratos.kernels.filters import gaussian_smooth
+    a = np.random.default_rng(sum(shape)).normal(size=shape) * 100.0
+    ref = gaussian_filter(a, sigma, mode="reflect", truncate=3.0)
+    got = gaussian_smooth(a, sigma, truncate=3.0)
+    assert got.shape == a.shape and got.dtype == np.float64
+    np.testing.assert_array_equal(got, ref)
+    assert np.isclose(got.sum(), a.sum(), rtol=0.2) or sigma == (10.0, 1.5)   # a smoothing, not a rescale
+
+
+def _masks():
+    rng = np.random.default_rng(7)
+    out = []
+    for shape, samp, frac in [((60, 80), (2.0, 3.0), 0.9), ((60, 80), (1.0, 1.0), 0.02),
+                              ((80, 50), (5.0, 5.0), 0.995), ((7, 3), (1.0, 1.0), 0.5), ((1, 9), (1.0, 1.0), 0.5),
+                              ((9, 1), (1.0, 2.0), 0.7), ((40, 40), (1.0, 1.0), 0.0)]:
+        v = rng.random(shape) > frac
+        v.flat[rng.integers(v.size)] = True
+        out.append((v, samp))
+    v = np.zeros((120, 70), bool)        # a DTM's valid core with a hole and a nodata border, as in avaAlr
+    v[10:100, 8:60] = True
+    v[40:60, 20:35] = False
+    out += [(v, (5.0, 5.0)), (v.T.copy(), (5.0, 2.0))]
+    return out
+
+
+@pytest.mark.parametrize("k", range(9))
+def test_nearest_valid_index_is_exactly_nearest(k):
+    from scipy.ndimage import distance_transform_edt
+
+    from dampm_kratos.kernels.filters import nearest_valid_index
+    v, samp = _masks()[k]
+    rows, cols = nearest_valid_index(v, samp)
+    assert rows.shape == v.shape and cols.shape == v.shape
+    assert v[rows, cols].all()                                   # every node points at a valid node
+    J, I = np.indices(v.shape)
+    assert (rows[v] == J[v]).all() and (cols[v] == I[v]).all()   # a valid node is its own nearest
+    d = np.hypot((J - rows) * samp[0], (I - cols) * samp[1])
+    np.testing.assert_array_equal(d, distance_transform_edt(~v, sampling=samp))   # and no other node is nearer
+    # brute force on the small ones: the distance is the minimum over all valid nodes
+    if v.size <= 5000:
+        vj, vi = np.nonzero(v)
+        brute = np.sqrt(((J[..., None] - vj) * samp[0]) ** 2 + ((I[..., None] - vi) * samp[1]) ** 2).min(-1)
+        np.testing.assert_array_equal(d, brute)
+
+
+def test_nearest_valid_index_refuses_an_empty_grid():
+    from dampm_kratos.kernels.filters import nearest_valid_index
+    with pytest.raises(ValueError, match="no valid node"):
+        nearest_valid_index(np.zeros((3, 4), bool))
+
+
+def test_numba_is_loaded_without_importing_scipy_linalg():
+    """kernels/jit.py: numba's BLAS probe (scipy.linalg, 0.13-0.26 s) is not run; scipy.linalg imports normally
+    afterwards, and a compiled np.dot still works (numba's own check finds the BLAS when it types one)."""
+    import subprocess
+    import sys
+    code = ("import sys\nfrom dampm_kratos.kernels.interp import bilinear\nimport dampm_kratos.kernels.mpm_compiled\n"
+            "import numpy as np\nbilinear(np.zeros((3, 3)), np.zeros(2), np.zeros(2), x0=0, y0=0, dx=1, dy=1)\n"
+            "assert 'scipy.linalg' not in sys.modules and 'scipy.ndimage' not in sys.modules, 'probed'\n"
+            "assert 'scipy.linalg.cython_blas' not in sys.modules\n"
+            "import scipy.linalg\nfrom dampm_kratos.kernels.jit import numba\n"
+            "f = numba.njit(lambda a, b: np.dot(a, b))\nassert f(np.ones(3), np.ones(3)) == 3.0\nprint('ok')\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr[-2000:]

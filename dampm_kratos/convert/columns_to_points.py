@@ -24,7 +24,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
-import numba
+from ..kernels.jit import numba
 import numpy as np
 
 from ..errors import InputError

@@ -28,6 +28,7 @@ import typing
 import numpy as np
 
 from ..kernels import mpm
+from ..kernels.filters import gaussian_smooth
 from ..kernels.mpm import ID_BITS, child_ids  # noqa: F401  (the id rule of splits, documented here)
 from ..parallel.balance import StripBalancer, TooManyRanks
 from ..parallel.decomposition import HALO, SerialDecomposition
@@ -74,13 +75,12 @@ class TerrainFields:
 def smoothed_elevation(terrain, scale):
     """The DTM smoothed by a Gaussian of standard deviation ``scale`` [m] (per axis in cells), normalised
     over the valid nodes (nodata does not pull the surface down) and reflected at the edges."""
-    from scipy.ndimage import gaussian_filter
     if scale <= 0:
         return terrain.z
     sig = (scale / terrain.dy, scale / terrain.dx)
     w = terrain.valid.astype(np.float64)
-    num = gaussian_filter(np.where(terrain.valid, terrain.z, 0.0), sig, mode="reflect", truncate=3.0)
-    den = gaussian_filter(w, sig, mode="reflect", truncate=3.0)
+    num = gaussian_smooth(np.where(terrain.valid, terrain.z, 0.0), sig, truncate=3.0)
+    den = gaussian_smooth(w, sig, truncate=3.0)
     return np.where(den > 1e-12, num / np.maximum(den, 1e-12), terrain.z)
 
 

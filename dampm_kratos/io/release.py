@@ -92,9 +92,11 @@ def _extend(thickness, inside, dx, dy):
     """Fill nodes outside Ψ with the value of the nearest node inside."""
     if inside.all():
         return thickness
-    from scipy.ndimage import distance_transform_edt
-    idx = distance_transform_edt(~inside, sampling=(dy, dx), return_distances=False, return_indices=True)
-    return thickness[tuple(idx)]
+    vals = thickness[inside]
+    if len(vals) and (vals == vals[0]).all():     # one thickness (a polygon's attribute): any nearest node's
+        return np.full_like(thickness, vals[0])   # value is this one
+    from ..kernels.filters import nearest_valid_index
+    return thickness[nearest_valid_index(inside, sampling=(dy, dx))]
 
 
 def _check_values(h, inside, *, x0, y0, dx, dy, file, field):

@@ -269,9 +269,8 @@ def read_terrain(path, *, crs=None, bbox=None, window=None, nodata: str = "error
                                     "with terrain.nodata = 'nearest'")
         if not valid.any():
             raise InputError("the domain holds no valid elevation", file=path, field="nodata")
-        from scipy.ndimage import distance_transform_edt
-        idx = distance_transform_edt(~valid, return_distances=False, return_indices=True)
-        arr = arr[tuple(idx)]
+        from ..kernels.filters import nearest_valid_index
+        arr = arr[nearest_valid_index(valid)]
     dx, dy = transform.a, -transform.e
     xmin, ymax = transform.c, transform.f
     z = np.ascontiguousarray(arr[::-1])

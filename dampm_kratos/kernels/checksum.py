@@ -11,13 +11,13 @@ added in blocks of 64 (``s2 += 64 s1 + Σ (64 - j) w_j``, ``s1 += Σ w_j``), whi
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from .jit import numba
 
 MAX_BYTES = 1 << 24
 _B = 64
 
 
-@njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True)
 def _fletcher32_words(words, tail, has_tail):
     n = words.shape[0]
     s1 = np.uint64(0)

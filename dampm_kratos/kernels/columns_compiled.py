@@ -1,7 +1,7 @@
 """The compiled (numba) kernels of :mod:`.columns` (imported only when they are used)."""
 from __future__ import annotations
 
-import numba
+from .jit import numba
 
 
 @numba.njit(cache=True, nogil=True)

@@ -1,7 +1,7 @@
 """The compiled (numba) bilinear interpolation of :mod:`.interp` (imported only when it is used)."""
 from __future__ import annotations
 
-import numba
+from .jit import numba
 
 
 @numba.njit(cache=True, nogil=True, fastmath=False)

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 
-import numba
+from .jit import numba
 import numpy as np
 
 from .basal import COULOMB, FRICTIONLESS, H_DRY, VOELLMY, resist

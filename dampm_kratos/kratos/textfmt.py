@@ -19,7 +19,7 @@ import io
 
 import numpy as np
 
-import numba
+from ..kernels.jit import numba
 
 CHUNK_BYTES = 1 << 24  # about 16 MB of text per chunk
 

@@ -1,0 +1,146 @@
+"""Raster filters of the terrain and release grids, numpy only: a Gaussian smoothing and the nearest-valid-node
+index of every node (exact Euclidean, anisotropic cells).
+
+They replace ``scipy.ndimage.gaussian_filter`` and ``distance_transform_edt(..., return_indices=True)``,
+whose package import (scipy's array-API layer and ``numpy.f2py`` with it) cost ~0.1 s of every short run
+(benchmarks/RESULTS.md, "Whole processes"). :func:`gaussian_smooth` sums in scipy's order and gives its
+values bit for bit (``mode='reflect'``, tested); :func:`nearest_valid_index` gives an exactly nearest node
+(the distances equal scipy's, tested), with its own tie rule where two valid nodes are equally near.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def gaussian_kernel(sigma: float, truncate: float) -> np.ndarray:
+    """Normalised weights ``w[0..r]`` of a Gaussian of standard deviation ``sigma`` [cells] cut at
+    ``r = int(truncate sigma + 0.5)`` cells (the half of a symmetric kernel, as scipy.ndimage builds it)."""
+    r = int(truncate * float(sigma) + 0.5)
+    x = np.arange(-r, r + 1)
+    phi = np.exp(-0.5 / (float(sigma) * float(sigma)) * x ** 2)
+    phi = phi / phi.sum()
+    return phi[r:]
+
+
+def gaussian_smooth(a: np.ndarray, sigma, truncate: float = 3.0) -> np.ndarray:
+    """``a`` smoothed by a separable Gaussian of standard deviation ``sigma`` [cells] per axis (a number or
+    one per axis), reflected at the edges (``d c b a | a b c d | d c b a``), cut at ``truncate`` standard
+    deviations; axes of ``sigma <= 1e-15`` are left as they are. Returns a new float64 array of ``a``'s shape.
+
+    Axis by axis in order, each output value as ``w0 x_i + Σ_{j = r..1} w_j (x_{i-j} + x_{i+j})``: scipy's
+    ``ndimage.correlate1d`` order for a symmetric kernel, so the values equal ``gaussian_filter(a, sigma,
+    mode='reflect', truncate=truncate)`` bit for bit (tests/test_kernels.py)."""
+    out = np.array(a, dtype=np.float64, copy=True)
+    sig = np.broadcast_to(np.asarray(sigma, dtype=np.float64), (out.ndim,))
+    for axis, s in enumerate(sig):
+        if s <= 1e-15:
+            continue
+        w = gaussian_kernel(s, truncate)
+        r = len(w) - 1
+        if r == 0:
+            continue
+        n = out.shape[axis]
+        moved = np.moveaxis(out, axis, 0)
+        pad = [(r, r)] + [(0, 0)] * (out.ndim - 1)
+        ext = np.pad(moved, pad, mode="symmetric")
+        acc = moved * w[0]
+        for j in range(r, 0, -1):
+            acc += (ext[r - j:r - j + n] + ext[r + j:r + j + n]) * w[j]
+        out = np.ascontiguousarray(np.moveaxis(acc, 0, axis))
+    return out
+
+
+def _nearest_along_rows(valid: np.ndarray):
+    """For each node, the row of the nearest valid node in its column and its distance in rows (``inf``
+    where the column holds none); equally near above and below: the lower row index."""
+    ny = valid.shape[0]
+    rows = np.arange(ny)[:, None]
+    before = np.where(valid, rows, -1)
+    np.maximum.accumulate(before, axis=0, out=before)
+    after = np.where(valid, rows, ny)
+    after = np.minimum.accumulate(after[::-1], axis=0)[::-1]
+    db = np.where(before >= 0, rows - before, np.iinfo(np.int64).max // 4)
+    da = np.where(after < ny, after - rows, np.iinfo(np.int64).max // 4)
+    take_after = da < db
+    near = np.where(take_after, after, before)
+    dist = np.where(take_after, da, db).astype(np.float64)
+    dist[dist >= np.iinfo(np.int64).max // 8] = np.inf
+    return near, dist
+
+
+def _lower_envelope(F, s2):
+    """For every row ``j`` and column ``i``: the column ``c`` minimising ``s2 (i - c)² + F[j, c]`` (``F`` finite in
+    the same columns of every row, at least one) — the lower envelope of parabolas of Felzenszwalb and
+    Huttenlocher (2012), built over the columns one at a time for all rows at once."""
+    ny, nx = F.shape
+    cols = np.flatnonzero(np.isfinite(F[0]))
+    rows = np.arange(ny)
+    V = np.empty((ny, len(cols)), dtype=np.int64)      # the stack of parabolas (their columns), per row
+    Z = np.empty((ny, len(cols) + 1))                  # where each one starts to be the lowest
+    k = np.zeros(ny, dtype=np.int64)                   # stack height - 1
+    q0 = int(cols[0])
+    V[:, 0] = q0
+    Z[:, 0] = -np.inf
+    for q in cols[1:]:
+        q = int(q)
+        fq = F[:, q] + s2 * q * q
+        while True:
+            p = V[rows, k]
+            s = (fq - (F[rows, p] + s2 * p * p)) / (2.0 * s2 * (q - p))
+            pop = (s <= Z[rows, k]) & (k > 0)
+            if not pop.any():
+                break
+            k[pop] -= 1
+        k += 1
+        V[rows, k] = q
+        Z[rows, k] = s
+    top = k
+    best = np.empty((ny, nx), dtype=np.int64)
+    m = np.zeros(ny, dtype=np.int64)
+    for i in range(nx):
+        while True:
+            adv = m < top
+            adv[adv] = Z[rows[adv], m[adv] + 1] < i
+            if not adv.any():
+                break
+            m[adv] += 1
+        best[:, i] = V[rows, m]
+    return best
+
+
+def nearest_valid_index(valid: np.ndarray, sampling=(1.0, 1.0)):
+    """Row and column indices of the nearest valid node of every node of a 2D grid (itself where valid).
+
+    Parameters
+    ----------
+    valid : (ny, nx) bool
+        The nodes that hold data; at least one.
+    sampling : (dy, dx)
+        Node spacing along the rows and the columns [m] (distances are ``sqrt((dy Δj)² + (dx Δi)²)``).
+
+    Returns
+    -------
+    (rows, cols) : two (ny, nx) int64 arrays
+        ``field[rows, cols]`` fills every node with its nearest valid node's value.
+
+    Exact and separable: along the longer axis each node's nearest valid node in its own line (two running
+    extrema), then across the lines the lower envelope of parabolas (:func:`_lower_envelope`). Where several
+    valid nodes are equally near, one of them, the same on every run (scipy's ``distance_transform_edt`` may
+    choose another; the distances are the same, tests/test_kernels.py).
+    """
+    valid = np.asarray(valid, dtype=bool)
+    if valid.ndim != 2:
+        raise ValueError("nearest_valid_index: a 2D grid")
+    if not valid.any():
+        raise ValueError("nearest_valid_index: no valid node")
+    sy, sx = (float(v) for v in sampling)
+    flip = valid.shape[0] < valid.shape[1]          # run the sequential sweep over the shorter axis
+    if flip:
+        valid, sy, sx = valid.T, sx, sy
+    near_row, g = _nearest_along_rows(valid)
+    F = (sy * g) ** 2                              # inf in the lines (columns) without a valid node
+    col = _lower_envelope(F, sx * sx)
+    row = np.take_along_axis(near_row, col, axis=1)
+    if flip:
+        return np.ascontiguousarray(col.T), np.ascontiguousarray(row.T)
+    return row, col
