@@ -81,3 +81,21 @@ def test_peak_rasters_units_and_conventions(run_dir):
     ppr, pfv = _read(run_dir / "peak_pressure.tif")[0], _read(run_dir / "peak_speed.tif")[0]
     np.testing.assert_allclose(ppr[wet], 300.0 * pfv[wet] ** 2 / 1e3, rtol=1e-9)
     assert pfv.max() > 1.0
+
+
+def test_peak_maps_drawn_beside_the_geotiffs_and_their_error_reaches_the_caller(tmp_path, monkeypatch, run_dir):
+    """write_peaks draws the PNG maps in a worker thread while the GeoTIFFs are written: both sets are there
+    after a run (above), and a failure of the maps is the run's failure (raised from the thread into the
+    caller), not lost; the GeoTIFFs are written all the same."""
+    assert sorted(p.name for p in run_dir.glob("peak_*.png")) == sorted(
+        p.with_suffix(".png").name for p in run_dir.glob("peak_*.tif"))
+    import dampm_kratos.plots as plots
+
+    def broken(*a, **k):
+        raise OSError(28, "No space left on device (test)")
+    monkeypatch.setattr(plots, "peak_maps", broken)
+    out = tmp_path / "run"
+    with pytest.raises(OSError, match="No space left"):
+        main(["run", str(_case(tmp_path)), "--out", str(out), "-q"])
+    assert len(list(out.glob("peak_*.tif"))) == len(list(run_dir.glob("peak_*.tif")))
+    assert not list(out.glob("peak_*.png"))

@@ -379,12 +379,19 @@ class Run:
             names += [self.out / f"{pr.name}.png" for pr in products]
 
         def write():
-            for pr in products:
-                write_geotiff(self.out / f"{pr.name}.tif", t, pr.values, nodata=pr.nodata, description=pr.description,
-                              units=pr.unit)
-            if self.case.outputs.png:
-                from ..plots import peak_maps
-                peak_maps(self.out, t, products, peaks.thickness > 0)
+            # the maps are drawn and encoded in a worker thread while GDAL writes the GeoTIFFs (numpy, zlib and
+            # GDAL leave the GIL); leaving the block waits for both, and an error of either reaches the caller
+            from concurrent.futures import ThreadPoolExecutor
+            with ThreadPoolExecutor(max_workers=1) as pool:
+                maps = None
+                if self.case.outputs.png:
+                    from ..plots import peak_maps
+                    maps = pool.submit(peak_maps, self.out, t, products, peaks.thickness > 0)
+                for pr in products:
+                    write_geotiff(self.out / f"{pr.name}.tif", t, pr.values, nodata=pr.nodata,
+                                  description=pr.description, units=pr.unit)
+                if maps is not None:
+                    maps.result()
         self._write(write, *names)
 
     # --- the loop --------------------------------------------------------------------------------
