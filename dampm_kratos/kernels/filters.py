@@ -6,6 +6,10 @@ whose package import (scipy's array-API layer and ``numpy.f2py`` with it) cost ~
 (benchmarks/RESULTS.md, "Whole processes"). :func:`gaussian_smooth` sums in scipy's order and gives its
 values bit for bit (``mode='reflect'``, tested); :func:`nearest_valid_index` gives an exactly nearest node
 (the distances equal scipy's, tested), with its own tie rule where two valid nodes are equally near.
+
+Cost of the nearest index (this 2-core VM): avaAlr's 915 x 417 nodes 0.05-0.06 s (scipy 0.02 s after its
+0.23 s import); a 3000 x 3000 grid with a nodata border 0.75-1.5 s (scipy 0.36 s): numpy's per-column
+sweep costs more than scipy's C loop on large grids, where reading the DTM and the run dwarf both.
 """
 from __future__ import annotations
 
@@ -54,57 +58,65 @@ def _nearest_along_rows(valid: np.ndarray):
     """For each node, the row of the nearest valid node in its column and its distance in rows (``inf``
     where the column holds none); equally near above and below: the lower row index."""
     ny = valid.shape[0]
-    rows = np.arange(ny)[:, None]
-    before = np.where(valid, rows, -1)
+    rows = np.arange(ny, dtype=np.int32)[:, None]
+    far = np.int32(2 * ny + 1)                       # farther than any node of the column
+    before = np.where(valid, rows, -far)
     np.maximum.accumulate(before, axis=0, out=before)
-    after = np.where(valid, rows, ny)
-    after = np.minimum.accumulate(after[::-1], axis=0)[::-1]
-    db = np.where(before >= 0, rows - before, np.iinfo(np.int64).max // 4)
-    da = np.where(after < ny, after - rows, np.iinfo(np.int64).max // 4)
+    after = np.where(valid[::-1], rows[::-1], 2 * far)
+    np.minimum.accumulate(after, axis=0, out=after)
+    after = after[::-1]
+    db = rows - before
+    da = after - rows
     take_after = da < db
     near = np.where(take_after, after, before)
-    dist = np.where(take_after, da, db).astype(np.float64)
-    dist[dist >= np.iinfo(np.int64).max // 8] = np.inf
+    dist = np.minimum(da, db).astype(np.float64)
+    dist[dist > ny] = np.inf
     return near, dist
 
 
 def _lower_envelope(F, s2):
     """For every row ``j`` and column ``i``: the column ``c`` minimising ``s2 (i - c)² + F[j, c]`` (``F`` finite in
     the same columns of every row, at least one) — the lower envelope of parabolas of Felzenszwalb and
-    Huttenlocher (2012), built over the columns one at a time for all rows at once."""
+    Huttenlocher (2012), built over the columns one at a time for all rows at once (flat indices: the
+    stack of row ``j`` is ``V.flat[j * m : j * m + m]``)."""
     ny, nx = F.shape
     cols = np.flatnonzero(np.isfinite(F[0]))
-    rows = np.arange(ny)
-    V = np.empty((ny, len(cols)), dtype=np.int64)      # the stack of parabolas (their columns), per row
-    Z = np.empty((ny, len(cols) + 1))                  # where each one starts to be the lowest
-    k = np.zeros(ny, dtype=np.int64)                   # stack height - 1
-    q0 = int(cols[0])
-    V[:, 0] = q0
-    Z[:, 0] = -np.inf
+    m = len(cols)
+    base = np.arange(ny, dtype=np.int64) * m          # row starts in the stacks
+    fbase = np.arange(ny, dtype=np.int64) * nx        # row starts in F
+    Ff = F.ravel()
+    V = np.empty(ny * m, dtype=np.int64)              # the stacks of parabolas (their columns)
+    Z = np.empty(ny * m)                              # where each one starts to be the lowest
+    top = base.copy()                                 # flat index of each stack's top
+    V[top] = cols[0]
+    Z[top] = -np.inf
+    fp = Ff[fbase + cols[0]] + s2 * float(cols[0]) ** 2   # F + s2 c² of each top, kept beside the stack
+    Fp = np.empty(ny * m)
+    Fp[top] = fp
     for q in cols[1:]:
         q = int(q)
-        fq = F[:, q] + s2 * q * q
+        fq = Ff[fbase + q] + s2 * q * q
         while True:
-            p = V[rows, k]
-            s = (fq - (F[rows, p] + s2 * p * p)) / (2.0 * s2 * (q - p))
-            pop = (s <= Z[rows, k]) & (k > 0)
+            p = V[top]
+            s = (fq - Fp[top]) / (2.0 * s2 * (q - p))
+            pop = (s <= Z[top]) & (top > base)
             if not pop.any():
                 break
-            k[pop] -= 1
-        k += 1
-        V[rows, k] = q
-        Z[rows, k] = s
-    top = k
+            top[pop] -= 1
+        top += 1
+        V[top] = q
+        Z[top] = s
+        Fp[top] = fq
     best = np.empty((ny, nx), dtype=np.int64)
-    m = np.zeros(ny, dtype=np.int64)
+    at = base.copy()
     for i in range(nx):
         while True:
-            adv = m < top
-            adv[adv] = Z[rows[adv], m[adv] + 1] < i
-            if not adv.any():
+            adv = np.flatnonzero(at < top)
+            adv = adv[Z[at[adv] + 1] < i]
+            if not len(adv):
                 break
-            m[adv] += 1
-        best[:, i] = V[rows, m]
+            at[adv] += 1
+        best[:, i] = V[at]
     return best
 
 
@@ -140,7 +152,7 @@ def nearest_valid_index(valid: np.ndarray, sampling=(1.0, 1.0)):
     near_row, g = _nearest_along_rows(valid)
     F = (sy * g) ** 2                              # inf in the lines (columns) without a valid node
     col = _lower_envelope(F, sx * sx)
-    row = np.take_along_axis(near_row, col, axis=1)
+    row = np.take_along_axis(near_row, col, axis=1).astype(np.int64)
     if flip:
         return np.ascontiguousarray(col.T), np.ascontiguousarray(row.T)
     return row, col
