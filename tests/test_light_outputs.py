@@ -101,3 +101,26 @@ def test_particles_errors_of_the_preview_and_of_the_write_reach_the_caller(tmp_p
     with pytest.raises(OSError, match="No space"):
         pl.run_particles(case, output=tmp_path / "b.h5", progress=lambda m: None)
     assert not (tmp_path / "b.png").exists()          # no preview of a file that was not written
+
+
+@pytest.mark.parametrize("opts", [{}, {"BIGTIFF": "YES"}, {"BIGTIFF": "YES", "TILED": "YES"}, {"ENDIANNESS": "BIG"}])
+@pytest.mark.parametrize("software", [None, "x", "some other software 1.2", "dampm-kratos 0.1.0"])
+def test_tiff_software_tag_read_without_gdal_is_what_gdal_reads(tmp_path, opts, software):
+    """The output guard reads a GeoTIFF's Software tag with a few bytes of struct (io.provenance._tiff_software):
+    classic and BigTIFF, tiled, either byte order, tag absent, short (inline) and long values — each as GDAL
+    reads it, so toolkit_file decides as before."""
+    import rasterio
+
+    from dampm_kratos.io.provenance import FORMAT, _tiff_software, toolkit_file
+    p = tmp_path / "f.tif"
+    with rasterio.open(p, "w", driver="GTiff", width=5, height=4, count=1, dtype="float32", crs="EPSG:32632",
+                       transform=rasterio.Affine(1.0, 0.0, 0.0, 0.0, -1.0, 4.0), **opts) as dst:
+        dst.write(np.zeros((1, 4, 5), "float32"))
+        if software:
+            dst.update_tags(TIFFTAG_SOFTWARE=software)
+    with rasterio.open(p) as src:
+        ref = src.tags().get("TIFFTAG_SOFTWARE", "")
+    assert _tiff_software(p) == ref == (software or "")
+    assert toolkit_file(p) == ref.startswith(FORMAT)
+    (tmp_path / "g.tif").write_bytes(b"not a tiff at all")
+    assert _tiff_software(tmp_path / "g.tif") is None and not toolkit_file(tmp_path / "g.tif")

@@ -139,6 +139,50 @@ def _png_software(path) -> str | None:
                 return data.split(b"\x00", 1)[1].decode("latin-1")
 
 
+def _tiff_software(path) -> str | None:
+    """The ``Software`` tag (305) of a TIFF's first image directory: ``""`` where the file has none, None where
+    the file is not a TIFF this parser reads (then the caller asks GDAL). Classic and BigTIFF, either byte
+    order; reading it takes ~0.1 ms where opening the file through rasterio takes ~9 ms."""
+    import struct
+    with open(path, "rb") as fh:
+        head = fh.read(16)
+        if head[:2] == b"II":
+            e = "<"
+        elif head[:2] == b"MM":
+            e = ">"
+        else:
+            return None
+        magic = struct.unpack(e + "H", head[2:4])[0]
+        if magic == 42:
+            ifd, count_fmt, entry, value_size = struct.unpack(e + "I", head[4:8])[0], "H", e + "HHI4s", 4
+        elif magic == 43:
+            ifd, count_fmt, entry, value_size = struct.unpack(e + "Q", head[8:16])[0], "Q", e + "HHQ8s", 8
+        else:
+            return None
+        fh.seek(ifd)
+        raw = fh.read(struct.calcsize(e + count_fmt))
+        if len(raw) < struct.calcsize(e + count_fmt):
+            return None
+        n = struct.unpack(e + count_fmt, raw)[0]
+        size = struct.calcsize(entry)
+        table = fh.read(n * size)
+        if len(table) < n * size:
+            return None
+        for k in range(n):
+            tag, typ, count, value = struct.unpack(entry, table[k * size:(k + 1) * size])
+            if tag != 305:
+                continue
+            if typ != 2:                       # not ASCII: not a tag this toolkit wrote
+                return ""
+            if count <= value_size:
+                data = value[:count]
+            else:
+                fh.seek(struct.unpack(e + ("I" if value_size == 4 else "Q"), value)[0])
+                data = fh.read(count)
+            return data.split(b"\x00", 1)[0].decode("latin-1")
+        return ""
+
+
 def toolkit_file(path) -> bool:
     """Whether an existing file carries the marker of a file this toolkit wrote (module docstring)."""
     path = Path(path)
@@ -157,9 +201,12 @@ def toolkit_file(path) -> bool:
         if suf == ".png":
             return (_png_software(path) or "").startswith(FORMAT)
         if suf in (".tif", ".tiff"):
-            import rasterio
-            with rasterio.open(path) as src:
-                return src.tags().get("TIFFTAG_SOFTWARE", "").startswith(FORMAT)
+            sw = _tiff_software(path)
+            if sw is None:                     # not a TIFF the parser reads: GDAL decides
+                import rasterio
+                with rasterio.open(path) as src:
+                    sw = src.tags().get("TIFFTAG_SOFTWARE", "")
+            return sw.startswith(FORMAT)
         if suf in (".vtu", ".pvd"):
             with open(path, "rb") as fh:
                 head = fh.read(1 << 16)

@@ -26,6 +26,8 @@ def _arraymath_without_blas_probe() -> None:
     sys.modules[_PROBED] = None          # an import of it raises ImportError: numba's probe says "no BLAS"
     try:
         import numba.np.arraymath  # noqa: F401
+    except ImportError:                  # a numba whose modules are laid out otherwise: it probes as it likes
+        pass
     finally:
         if sys.modules.get(_PROBED, False) is None:
             del sys.modules[_PROBED]
