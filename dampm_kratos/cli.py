@@ -13,7 +13,7 @@ import textwrap
 from pathlib import Path
 
 from . import __version__
-from .errors import ConservationError, DampmError, InputError, OutputError, exit_code_of
+from .errors import WRITE_ERRNOS, ConservationError, DampmError, InputError, OutputError, exit_code_of
 
 EXIT_INPUT = 2
 EXIT_CHECK = 3
@@ -558,6 +558,13 @@ def main(argv=None) -> int:
     except DampmError as exc:
         print(f"dampm {a.command}: error: {exc}", file=sys.stderr)
         return EXIT_INPUT
+    except OSError as exc:
+        if getattr(exc, "errno", None) not in WRITE_ERRNOS:
+            raise                           # not a failed write: a bug or the environment, with its traceback
+        # a failed write outside the atomic writers (which raise OutputError themselves): the same message
+        err = OutputError.from_os(exc, exc.filename or Path.cwd())
+        print(f"dampm {a.command}: error: {err}", file=sys.stderr)
+        return EXIT_OUTPUT
     except KeyboardInterrupt:
         print(f"dampm {a.command}: interrupted", file=sys.stderr)
         return 130

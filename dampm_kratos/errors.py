@@ -5,6 +5,8 @@ one message and exit code 2; library users catch it like any exception.
 """
 from __future__ import annotations
 
+import errno as _errno
+
 
 class DampmError(Exception):
     """Base class of every error this package raises on purpose."""
@@ -73,7 +75,6 @@ class OutputError(DampmError):
     @classmethod
     def from_os(cls, exc: BaseException, path) -> "OutputError":
         """The error for an ``OSError`` (or an h5py error wrapping one) met while writing ``path``."""
-        import errno as _errno
         import os
         import shutil
         from pathlib import Path
@@ -118,6 +119,9 @@ class MemoryLimitError(InputError):
     """A request would need more memory than the machine has."""
 
 
+#: errno values of a failed write (disk full, quota, file too large, I/O error, permissions, read-only)
+WRITE_ERRNOS = (_errno.ENOSPC, _errno.EDQUOT, _errno.EFBIG, _errno.EIO, _errno.EACCES, _errno.EPERM, _errno.EROFS)
+
 #: exit codes of the ``dampm`` command (``dampm run --help``, docs/run-folders.md)
 EXIT_CODES = {0: "finished", 1: "internal error (a bug: please report it)",
               2: "bad input, or a run that cannot go on (the message names the file, key and fix)",
@@ -131,6 +135,8 @@ def exit_code_of(exc: BaseException) -> int:
     if isinstance(exc, ConservationError):
         return 3
     if isinstance(exc, OutputError):
+        return 4
+    if isinstance(exc, OSError) and exc.errno in WRITE_ERRNOS:      # a failed write outside the atomic writers
         return 4
     if isinstance(exc, DampmError):
         return 2

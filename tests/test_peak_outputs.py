@@ -83,10 +83,12 @@ def test_peak_rasters_units_and_conventions(run_dir):
     assert pfv.max() > 1.0
 
 
-def test_peak_maps_drawn_beside_the_geotiffs_and_their_error_reaches_the_caller(tmp_path, monkeypatch, run_dir):
+def test_peak_maps_drawn_beside_the_geotiffs_and_their_error_reaches_the_caller(
+        tmp_path, monkeypatch, run_dir, capsys):
     """write_peaks draws the PNG maps in a worker thread while the GeoTIFFs are written: both sets are there
     after a run (above), and a failure of the maps is the run's failure (raised from the thread into the
-    caller), not lost; the GeoTIFFs are written all the same."""
+    caller: a disk-full error is exit code 4 with its message, no traceback), not lost; the GeoTIFFs are
+    written all the same."""
     assert sorted(p.name for p in run_dir.glob("peak_*.png")) == sorted(
         p.with_suffix(".png").name for p in run_dir.glob("peak_*.tif"))
     import dampm_kratos.plots as plots
@@ -95,7 +97,8 @@ def test_peak_maps_drawn_beside_the_geotiffs_and_their_error_reaches_the_caller(
         raise OSError(28, "No space left on device (test)")
     monkeypatch.setattr(plots, "peak_maps", broken)
     out = tmp_path / "run"
-    with pytest.raises(OSError, match="No space left"):
-        main(["run", str(_case(tmp_path)), "--out", str(out), "-q"])
+    assert main(["run", str(_case(tmp_path)), "--out", str(out), "-q"]) == 4     # EXIT_OUTPUT, no traceback
+    err = capsys.readouterr().err
+    assert "No space left on device" in err and "Traceback" not in err
     assert len(list(out.glob("peak_*.tif"))) == len(list(run_dir.glob("peak_*.tif")))
     assert not list(out.glob("peak_*.png"))

@@ -9,7 +9,6 @@ removed and the previous file of that name intact.
 from __future__ import annotations
 
 import contextlib
-import errno
 import os
 import tempfile
 from pathlib import Path
@@ -18,8 +17,8 @@ from ..errors import DampmError, OutputError
 from .provenance import check_output
 
 
-#: errno values of a write that failed for want of space, permission or a working device
-WRITE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EIO, errno.EACCES, errno.EPERM, errno.EROFS)
+#: errno values of a write that failed for want of space, permission or a working device (errors.WRITE_ERRNOS)
+from ..errors import WRITE_ERRNOS  # noqa: E402
 
 
 def _io_error(exc: BaseException) -> bool:
