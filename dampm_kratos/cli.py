@@ -532,6 +532,9 @@ def _quiet_pipe() -> int:
 
 
 def main(argv=None) -> int:
+    if argv is None:                 # the dampm process itself (not a call from Python): see memory.start_up
+        from .memory import start_up
+        start_up()
     parser = build_parser()
     try:
         a = parser.parse_args(argv)

@@ -3,6 +3,7 @@
 module like ``errors`` and ``units``: every room may use it, it imports nothing of the package but errors."""
 from __future__ import annotations
 
+import gc
 import os
 
 from .errors import MemoryLimitError
@@ -36,3 +37,33 @@ def check_memory(n: int, fraction: float, *, bytes_per_particle: int, field="par
                                f"(limit {fraction:g} of it)", field=field,
                                fix=f"ask for at most {nmax:.3g} {what}, or run on a machine with more memory")
     return need
+
+
+# --- the cyclic garbage collector over a process's start-up -----------------------------------------------------
+_START_UP = False
+
+
+def start_up() -> None:
+    """The ``dampm`` process begins (:func:`dampm_kratos.cli.main` called without arguments, as the command
+    runs it): the cyclic garbage collector is off until :func:`started`.
+
+    A short run's start-up — the imports, numba's first dispatch with its typing and lowering registries —
+    creates ~10⁵ objects that live as long as the process and no cyclic garbage worth collecting; the
+    collector's passes over them (two full ones and ~20 of the middle generation) cost 0.15-0.2 s of a
+    1.8 s avaAlr run (benchmarks/RESULTS.md, "Whole processes"). Library use (``main([...])`` in tests,
+    scripts importing the package) keeps the collector as it is."""
+    global _START_UP
+    if gc.isenabled():
+        gc.disable()
+        _START_UP = True
+
+
+def started() -> None:
+    """The long phase begins (a run's time loop, a coupled event's intervals): what start-up made is frozen
+    (``gc.freeze``: kept for the process's life, never scanned again) and the collector is on again, so that
+    the steps' garbage is collected as usual and cheaply. Does nothing unless :func:`start_up` turned it off."""
+    global _START_UP
+    if _START_UP:
+        _START_UP = False
+        gc.freeze()
+        gc.enable()

@@ -121,3 +121,30 @@ def test_writes_are_atomic(gis, monkeypatch, capsys, crash, rc):
     assert out.read_bytes() == before, "the previous output was changed by a failed write"
     assert sorted(p.name for p in out.parent.iterdir()) == files_before, "a temporary file was left behind"
     assert not list(out.parent.glob("*.tmp"))
+
+
+def test_garbage_collector_off_over_the_start_up_of_the_dampm_process_only(tmp_path):
+    """memory.start_up / started: the dampm process (main() without arguments) runs its start-up without the
+    cyclic garbage collector and turns it back on, with the start-up's objects frozen, when the run's time
+    loop begins; main([...]) called from Python (tests, scripts) leaves the collector alone."""
+    import gc
+
+    from dampm_kratos import memory
+    case = Path(__file__).resolve().parents[1] / "cases" / "sliding_wall" / "case.toml"
+    small = ["--set", "particles.n=300", "--set", "time.end=0.2", "--set", "outputs.snapshot_interval=0",
+             "--set", "outputs.png=false"]
+    code = ("import gc, sys\nimport dampm_kratos.memory as m\nseen = []\n_started = m.started\n"
+            "def started():\n    seen.append(gc.isenabled())\n    _started()\n    seen.append(gc.isenabled())\n"
+            "m.started = started\nimport dampm_kratos.dampm.run as r\nr.started = started\n"
+            f"sys.argv = ['dampm', 'run', {str(case)!r}, '--out', {str(tmp_path / 'run')!r}, '-q', *{small!r}]\n"
+            "from dampm_kratos.cli import main\nrc = main()\n"
+            "print(rc, seen, gc.isenabled(), gc.get_freeze_count() > 0)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.split("\n")[-2] == "0 [False, True] True True", r.stdout
+    # from Python: nothing changes
+    before = (gc.isenabled(), gc.get_freeze_count())
+    assert main(["run", str(case), "--out", str(tmp_path / "run2"), "-q", *small]) == 0
+    assert (gc.isenabled(), gc.get_freeze_count()) == before
+    memory.started()                                   # without start_up: does nothing
+    assert (gc.isenabled(), gc.get_freeze_count()) == before

@@ -770,6 +770,8 @@ class Couple:
                 raise
 
     def _loop(self):
+        from ..memory import started
+        started()                    # the process's start-up is over (memory.started: the collector back on)
         c = self.case
         end, dtc = c.run.time.end, c.couple.interval
         tol = 1e-9 * max(1.0, end)

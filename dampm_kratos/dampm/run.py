@@ -31,6 +31,7 @@ from ..config.run import physics_part
 from ..errors import DampmError, InputError, exit_code_of
 from ..io.atomic import write_text
 from ..io.provenance import TIMESERIES_HEADER, OutputGuard, compare_inputs, digest_inputs, guarded, input_files
+from ..memory import started
 from ..parallel.decomposition import make_decomposition
 from ..particles.particleset import ParticleSet
 from ..particles.schema import COLUMNS
@@ -410,6 +411,7 @@ class Run:
                     self.folder.release()
 
     def _loop(self, stop):
+        started()                    # the process's start-up is over (memory.started: the collector back on)
         case, s, dec = self.case, self.solver, self.dec
         end = case.time.end
         cp_dt = case.checkpoint.interval
