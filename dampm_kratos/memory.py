@@ -50,8 +50,9 @@ def start_up() -> None:
     A short run's start-up — the imports, numba's first dispatch with its typing and lowering registries —
     creates ~10⁵ objects that live as long as the process and no cyclic garbage worth collecting; the
     collector's passes over them (two full ones and ~20 of the middle generation) cost 0.15-0.2 s of a
-    1.8 s avaAlr run (benchmarks/RESULTS.md, "Whole processes"). Library use (``main([...])`` in tests,
-    scripts importing the package) keeps the collector as it is."""
+    1.8 s avaAlr run (benchmarks/RESULTS.md, "Whole processes"). Commands without a long phase (``particles``,
+    ``convert``, ``deck``, ``info``: bounded jobs on numpy arrays) finish with it off. Library use
+    (``main([...])`` in tests, scripts importing the package) keeps the collector as it is."""
     global _START_UP
     if gc.isenabled():
         gc.disable()
