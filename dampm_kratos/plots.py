@@ -21,8 +21,7 @@ def particles_figure(path, terrain, parts, polygon=None, *, title="", margin=0.1
 
 def particles_figure_bytes(terrain, parts, polygon=None, *, title="", margin=0.15) -> bytes:
     """:func:`particles_figure`'s PNG file as bytes (drawn and encoded, not written)."""
-    from .io.png import encode_png, particles_preview
-    from .io.provenance import software
+    from .io.png import particles_preview, toolkit_png
     pos = parts["position"]
     n = len(parts)
     fx0, fy0, fx1, fy1 = terrain.footprint
@@ -38,7 +37,7 @@ def particles_figure_bytes(terrain, parts, polygon=None, *, title="", margin=0.1
     rgb, (vmin, vmax) = particles_preview(terrain, pos, parts["thickness"], polygon=polygon, extent=ext)
     desc = (f"{n} particles coloured by their vertical thickness h (mean per pixel), {vmin:.6g} to {vmax:.6g} m; "
             f"red: the release boundary; map window {[round(float(v), 3) for v in ext]} (m, the terrain's CRS)")
-    return encode_png(rgb, {"Software": software(), "Title": title or "dampm particles", "Description": desc})
+    return toolkit_png(rgb, {"Title": title or "dampm particles", "Description": desc})
 
 
 def peak_maps(folder, terrain, products, wet, *, margin=10):

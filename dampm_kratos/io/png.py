@@ -68,10 +68,15 @@ def encode_png(rgb: np.ndarray, text: dict | None = None, level: int = 1) -> byt
     return b"".join(out)
 
 
+def toolkit_png(rgb, text: dict | None = None) -> bytes:
+    """``rgb`` encoded as a PNG file with the toolkit's ``Software`` marker (the output guard's) and ``text``."""
+    from .provenance import software
+    return encode_png(rgb, {"Software": software(), **(text or {})})
+
+
 def write_png(path, rgb, text: dict | None = None):
     """Write ``rgb`` as a PNG (atomically), with the toolkit's ``Software`` marker and ``text`` chunks."""
-    from .provenance import software
-    return write_png_bytes(path, encode_png(rgb, {"Software": software(), **(text or {})}))
+    return write_png_bytes(path, toolkit_png(rgb, text))
 
 
 def write_png_bytes(path, data: bytes):

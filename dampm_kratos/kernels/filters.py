@@ -90,9 +90,8 @@ def _lower_envelope(F, s2):
     top = base.copy()                                 # flat index of each stack's top
     V[top] = cols[0]
     Z[top] = -np.inf
-    fp = Ff[fbase + cols[0]] + s2 * float(cols[0]) ** 2   # F + s2 c² of each top, kept beside the stack
-    Fp = np.empty(ny * m)
-    Fp[top] = fp
+    Fp = np.empty(ny * m)                             # F + s2 c² of each parabola, kept beside the stack
+    Fp[top] = Ff[fbase + cols[0]] + s2 * float(cols[0]) ** 2
     for q in cols[1:]:
         q = int(q)
         fq = Ff[fbase + q] + s2 * q * q

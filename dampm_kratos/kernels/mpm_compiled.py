@@ -16,10 +16,10 @@ from __future__ import annotations
 
 import math
 
-from .jit import numba
 import numpy as np
 
 from .basal import COULOMB, FRICTIONLESS, H_DRY, VOELLMY, resist
+from .jit import numba
 
 FASTMATH = {"nsz", "arcp", "contract", "afn", "reassoc"}
 _resist = numba.njit(cache=True, inline="always")(resist)
