@@ -492,3 +492,77 @@ def test_split_kernels_match_reference(seed, nbins):
     a, b = sr["ids"][kr], sr["ids"][n:]
     assert np.all((a >> 32) % 2 == 1) and np.array_equal(b - a, np.full(mr, 1 << 32))
     np.testing.assert_allclose(0.5 * (sr["pos"][kr] + sr["pos"][n:]), pos[kr], rtol=0, atol=1e-9)
+
+
+# --- tiles: the nodes P2G reaches, and only those updated ---------------------------------------------------
+
+def _tile_of_nodes(s):
+    """Per tile of the box: does any node of it receive a deposit (any of the 7 fields nonzero) by the
+    reference P2G of ``s`` (every particle and, separately, each particle's own nodes)?"""
+    g = s.block(7)
+    mpm.p2g_reference(s.pos, s.vel, s.mass, s.volume, s.area, s.stress, g, gx0=s.gx0, gy0=s.gy0, dx=s.dx,
+                      dy=s.dy, order=s.order)
+    touched = np.any(g != 0.0, axis=2)
+    t = mpm.TILE
+    want = np.zeros(mpm.new_tiles(s.ny, s.nx).shape, bool)
+    for tj in range(want.shape[0]):
+        for ti in range(want.shape[1]):
+            want[tj, ti] = touched[tj * t:(tj + 1) * t, ti * t:(ti + 1) * t].any()
+    return want
+
+
+@pytest.mark.parametrize("order", ORDERS)
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("few", [False, True])
+def test_p2g_marks_every_tile_it_deposits_in(seed, order, few):
+    """Every tile holding a node P2G wrote (the quadratic spread's 4 x 4 included) is marked, and no tile
+    beyond the particles' reach (their cell -1 .. +2) is."""
+    s = State(seed + 300, order, n=6 if few else 400)
+    tiles = mpm.new_tiles(s.ny, s.nx)
+    g = s.block(7)
+    mpm.p2g(s.pos, s.vel, s.mass, s.volume, s.area, s.stress, g, gx0=s.gx0, gy0=s.gy0, dx=s.dx, dy=s.dy,
+            order=s.order, tiles=tiles)
+    want = _tile_of_nodes(s)
+    assert np.all(tiles[want] == 1), "a tile with deposits is not marked"
+    # the marks' reach: the tiles of nodes cell - 1 .. cell + 2 of some particle
+    t = mpm.TILE
+    reach = np.zeros(tiles.shape, bool)
+    ci = np.floor((s.pos[:, 0] - s.gx0) / s.dx).astype(int)
+    cj = np.floor((s.pos[:, 1] - s.gy0) / s.dy).astype(int)
+    for a, b in zip(cj, ci):
+        reach[max(a - 1, 0) // t:min(a + 2, s.ny - 1) // t + 1, max(b - 1, 0) // t:min(b + 2, s.nx - 1) // t + 1] = True
+    assert np.all(reach[tiles == 1]), "a tile beyond every particle's reach is marked"
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_grid_update_and_peaks_visit_only_marked_tiles(seed):
+    """The grid update writes every node of the marked tiles (as the reference does) and no other; the peak
+    fields change only under marked tiles."""
+    s = State(seed + 400, 2)
+    nodes_in = _node_state(s)
+    grid = s.block(7)
+    for k, a in enumerate(nodes_in):
+        grid[..., k] = a
+    tiles = (s.rng.random(mpm.new_tiles(s.ny, s.nx).shape) < 0.5).astype(np.uint8)
+    kw = dict(j0=s.j0, i0=s.i0, dt=0.01, g=9.81, dx=s.dx, dy=s.dy, rho=1000.0, model=mpm.VOELLMY, mu=0.155,
+              xi=4000.0, tau_y=0.0, eta=0.0, n_hb=1.0, curvature=True)
+    ref = np.zeros((s.ny, s.nx, 5))
+    mpm.grid_update_reference(grid, s.slope, s.hessian, ref, **kw)
+    got = np.full((s.ny, s.nx, 5), np.nan)
+    mpm.grid_update(grid, s.slope, s.hessian, got, tiles=tiles, **kw)
+    on = np.kron(tiles, np.ones((mpm.TILE, mpm.TILE), np.uint8))[:s.ny, :s.nx].astype(bool)
+    assert np.all(np.isnan(got[~on])), "a node outside the marked tiles was written"
+    assert close(got[on], ref[on], 1e-11)
+    # peaks: only under marked tiles
+    grid[..., 5] = np.abs(grid[..., 5])
+    shape = (s.NY, s.NX)
+    pk = [np.zeros(shape), np.zeros(shape), np.zeros(shape), np.full(shape, np.inf)]
+    mpm.update_peaks(grid, ref, s.slope, *pk, j0=s.j0, i0=s.i0, cell_area=s.dx * s.dy, rho=1000.0, threshold=0.05,
+                     time=2.0, tiles=tiles)
+    full = [np.zeros(shape), np.zeros(shape), np.zeros(shape), np.full(shape, np.inf)]
+    mpm.update_peaks_reference(np.where(on[..., None], grid, 0.0), ref, s.slope, *full, j0=s.j0, i0=s.i0,
+                               cell_area=s.dx * s.dy, rho=1000.0, threshold=0.05, time=2.0)
+    for a, b in zip(pk[:3], full[:3]):
+        assert close(a, b, 1e-14)
+    assert np.array_equal(pk[3], full[3])
+    assert np.any(pk[0] > 0) and np.any(np.isfinite(pk[3])) and np.any(np.isinf(pk[3]))

@@ -109,6 +109,12 @@ def init_footprints(parts):
         fp[unset, 3] = half
 
 
+def _new_nodes(shape):
+    """The step's node block, uninitialised: the grid update writes every node of the marked tiles, and G2P
+    reads no other (tests replace this by a NaN fill to show it)."""
+    return np.empty(shape)
+
+
 class Extent(typing.NamedTuple):
     """The global CFL speed [m/s], particle extent [m] and particle count of a step's reductions."""
 
@@ -295,13 +301,17 @@ class Solver:
         grid = np.zeros((ny, nx, len(mpm.GRID_FIELDS)))     # interleaved: one cache line per node
         p = self.p
         pos, vel = p["position"], p["velocity"]
+        # the tiles of nodes the particles reach (and the exchanges use): only their nodes are updated and
+        # read; the rest of a spread flow's box stays as np.empty left it (G2P reads no node outside them)
+        tiles = mpm.new_tiles(ny, nx)
         mpm.p2g(pos, vel, p["mass"], p["volume"], p["area"], p["stress"], grid, gx0=gx0, gy0=gy0, dx=t.dx,
-                dy=t.dy, order=ph.order)
+                dy=t.dy, order=ph.order, tiles=tiles)
         self.dec.halo_sum(grid, box)
-        nodes = np.empty((ny, nx, len(mpm.NODE_FIELDS)))
+        self.dec.mark_exchanged(tiles, box, mpm.TILE)
+        nodes = _new_nodes((ny, nx, len(mpm.NODE_FIELDS)))
         mpm.grid_update(grid, tf.slope, tf.hessian, nodes, j0=j0, i0=i0, dt=dt, g=ph.g, dx=t.dx, dy=t.dy,
                         rho=ph.rho, model=ph.model, mu=ph.mu, xi=ph.xi, tau_y=ph.tau_y, eta=ph.eta, n_hb=ph.n_hb,
-                        curvature=ph.curvature_friction)
+                        curvature=ph.curvature_friction, tiles=tiles)
         self.dec.ghost_fill(nodes, box)
         own_lo, own_hi = self.balance.own_limits()
         slack = SLACK[ph.order]          # G2P flags only the particles beyond the slack (see SLACK)
@@ -322,7 +332,7 @@ class Solver:
         self.step_count += 1
         self.dt = dt
         self._cells_axis = self.balance.axis
-        self._peaks(grid, nodes, box)
+        self._peaks(grid, nodes, box, tiles)
         if st[_ST["split"]] and not st[_ST["nonfinite"]]:
             self._split(self._store.extra("split")[:int(st[_ST["split"]])].copy(), st, hist, own_lo, own_hi)
         if st[_ST["gone"]] and not st[_ST["nonfinite"]]:
@@ -373,11 +383,12 @@ class Solver:
         st[_ST["ymax"]] = max(st[_ST["ymax"]], ymax)
         self.splits += k
 
-    def _peaks(self, grid, nodes, box):
+    def _peaks(self, grid, nodes, box, tiles):
         j0, i0, _, _ = box
         t, pk = self.terrain, self.peaks
         mpm.update_peaks(grid, nodes, self.tf.slope, pk.thickness, pk.speed, pk.pressure, pk.arrival, j0=j0, i0=i0,
-                         cell_area=t.dx * t.dy, rho=self.phys.rho, threshold=self.arrival_threshold, time=self.time)
+                         cell_area=t.dx * t.dy, rho=self.phys.rho, threshold=self.arrival_threshold, time=self.time,
+                         tiles=tiles)
 
     def _row(self, st, hist):
         """Reduce this step's accounting over the ranks (one sum, one max); the time-series row."""

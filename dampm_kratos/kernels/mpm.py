@@ -572,25 +572,46 @@ def split_apply_reference(idx, n0, pos, footprint, ids, mass, volume, area, flag
 from . import mpm_compiled as _c  # noqa: E402
 
 
-def p2g(pos, vel, mass, volume, area, stress, grid, *, gx0, gy0, dx, dy, order):
-    """Compiled :func:`p2g_reference`.
+#: nodes per tile side (:data:`~.mpm_compiled.TILE_SHIFT`): P2G marks the tiles it deposits in, the grid
+#: update and the peak fields visit only those
+TILE = 1 << _c.TILE_SHIFT
+
+
+def new_tiles(ny, nx):
+    """An unmarked tile mask for a box of ``ny x nx`` nodes (uint8, one entry per :data:`TILE` x TILE)."""
+    return np.zeros((-(-ny // TILE), -(-nx // TILE)), dtype=np.uint8)
+
+
+def all_tiles(grid):
+    """Every tile of ``grid``'s box marked (the references' whole-box semantics)."""
+    return np.ones(new_tiles(grid.shape[0], grid.shape[1]).shape, dtype=np.uint8)
+
+
+def p2g(pos, vel, mass, volume, area, stress, grid, *, gx0, gy0, dx, dy, order, tiles=None):
+    """Compiled :func:`p2g_reference`; marks in ``tiles`` (:func:`new_tiles`, optional) every tile holding a
+    node a particle can reach (the quadratic basis: its cell −1 … +2 along each axis, the spread included;
+    the linear: the cell's corners).
 
     Returns, for the linear basis, the number of runs of consecutive particles in one cell (the kernel
     keeps a run's corner sums in registers; nothing reorders the particles, so this is a diagnostic of
     their order only), None for the quadratic basis.
     """
+    if tiles is None:
+        tiles = new_tiles(grid.shape[0], grid.shape[1])
     if order != 1:
         return _c.p2g_o2(pos, vel, mass, volume, area, stress, float(gx0), float(gy0), float(dx), float(dy), grid,
-                         spread_min_area(dx, dy))
+                         spread_min_area(dx, dy), tiles)
     f = _c.p2g_o1
-    return f(pos, vel, mass, volume, area, stress, float(gx0), float(gy0), float(dx), float(dy), grid)
+    return f(pos, vel, mass, volume, area, stress, float(gx0), float(gy0), float(dx), float(dy), grid, tiles)
 
 
 def grid_update(grid, slope, hessian, nodes, *, j0, i0, dt, g, dx, dy, rho, model, mu, xi, tau_y, eta, n_hb,
-                curvature):
-    """Compiled :func:`grid_update_reference`."""
+                curvature, tiles=None):
+    """Compiled :func:`grid_update_reference` on the nodes of the marked ``tiles`` (all of them by default);
+    the other nodes of ``nodes`` are left as they were."""
     _c.grid_update(grid, slope, hessian, nodes, int(j0), int(i0), float(dt), float(g), float(rho), int(model),
-                   float(mu), float(xi), float(tau_y), float(eta), float(n_hb), bool(curvature), 1.0 / (dx * dy))
+                   float(mu), float(xi), float(tau_y), float(eta), float(n_hb), bool(curvature), 1.0 / (dx * dy),
+                   all_tiles(grid) if tiles is None else tiles)
 
 
 _NO_CELLS = np.zeros((1, 1), dtype=np.bool_)
@@ -636,10 +657,10 @@ def g2p_accounted(pos, vel, mass, volume, area, height, stress, slope, nodes, va
 
 
 def update_peaks(grid, nodes, slope, thickness, speed, pressure, arrival, *, j0, i0, cell_area, rho, threshold,
-                 time):
-    """Compiled :func:`update_peaks_reference`."""
+                 time, tiles=None):
+    """Compiled :func:`update_peaks_reference` from the nodes of the marked ``tiles`` (all by default)."""
     _c.update_peaks(grid, nodes, slope, thickness, speed, pressure, arrival, int(j0), int(i0), float(cell_area),
-                    float(rho), float(threshold), float(time))
+                    float(rho), float(threshold), float(time), all_tiles(grid) if tiles is None else tiles)
 
 
 def column_stats(pos, vel, mass, height, g):

@@ -22,6 +22,10 @@ from .basal import COULOMB, FRICTIONLESS, H_DRY, VOELLMY, resist
 from .jit import numba
 
 FASTMATH = {"nsz", "arcp", "contract", "afn", "reassoc"}
+#: the box's nodes are grouped in tiles of 2**TILE_SHIFT x 2**TILE_SHIFT: P2G marks the tiles it deposits in
+#: (``tiles[tj, ti] = 1``), the grid update and the peak fields visit only those (a spread flow's box is
+#: mostly empty: on avaAlr at 10^4 columns late in the run 3 000 columns in a box of 10^5 nodes)
+TILE_SHIFT = 3
 _resist = numba.njit(cache=True, inline="always")(resist)
 _jit = numba.njit(cache=True, nogil=True, fastmath=FASTMATH)
 _inline = numba.njit(cache=True, inline="always", fastmath=FASTMATH)
@@ -74,6 +78,20 @@ def _w2(f):
 
 
 # --- P2G ---------------------------------------------------------------------------------------------------
+@_inline
+def _mark(tiles, jlo, jhi, ilo, ihi):
+    """Mark the tiles of the node rectangle ``[jlo, jhi] x [ilo, ihi]`` (unsigned; at most 2 x 2 tiles)."""
+    sh = np.uint64(TILE_SHIFT)
+    tj0 = jlo >> sh
+    tj1 = min(jhi >> sh, np.uint64(tiles.shape[0] - 1))
+    ti0 = ilo >> sh
+    ti1 = min(ihi >> sh, np.uint64(tiles.shape[1] - 1))
+    tiles[tj0, ti0] = 1
+    tiles[tj0, ti1] = 1
+    tiles[tj1, ti0] = 1
+    tiles[tj1, ti1] = 1
+
+
 @numba.njit(cache=True, nogil=True, fastmath=FASTMATH)   # a call per cell change (numba cannot inline 31 args)
 def _flush_o1(grid, j, i, idx, idy, m00, m10, m01, m11, u00, u10, u01, u11, v00, v10, v01, v11, o00, o10, o01, o11,
               a00, a10, a01, a11, sxx_0, sxx_1, sxy_0, sxy_1, sxy0_, sxy1_, syy_0, syy_1):
@@ -112,7 +130,7 @@ def _flush_o1(grid, j, i, idx, idy, m00, m10, m01, m11, u00, u10, u01, u11, v00,
 
 
 @_jit
-def p2g_o1(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy, grid):
+def p2g_o1(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy, grid, tiles):
     """Linear P2G, accumulating runs of consecutive particles in one cell in registers.
 
     The four corner sums of the 7 fields of a cell are kept in scalars while the particles stay in that
@@ -148,6 +166,7 @@ def p2g_o1(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy, grid):
             cj = bj
             have = True
             runs += 1
+            _mark(tiles, bj, bj + np.uint64(1), bi, bi + np.uint64(1))
         tx = fx - bi
         ty = fy - bj
         w00 = (1.0 - tx) * (1.0 - ty)
@@ -217,7 +236,7 @@ def _w2pair(f, e):
 
 
 @_jit
-def p2g_o2(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy, grid, spread_min_area):
+def p2g_o2(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy, grid, spread_min_area, tiles):
     """Quadratic P2G: mass, momentum and forces at the particle, volume and area averaged over the four
     points ``x ± ex dx ± ey dy`` of the column's extent (``mpm.spread_half_width``).
 
@@ -225,12 +244,28 @@ def p2g_o2(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy, grid, spread_
     particles, all but ``2 e`` of them per axis), the average of the quadratic pieces is exact as
     ``w + ½ e² w''`` with ``w'' = (1, −2, 1)``: the volume then goes to the same 3 x 3 nodes in the same
     pass; otherwise a second pass spreads it over the (at most 4 x 4) nodes the two points reach.
-    Columns of area below ``spread_min_area`` [m²] are point-sampled (``mpm.SPREAD_MIN``)."""
+    Columns of area below ``spread_min_area`` [m²] are point-sampled (``mpm.SPREAD_MIN``). The tiles of
+    the nodes a particle can reach (its cell -1 to +2, the spread included) are marked in ``tiles``, once
+    per run of particles in one cell."""
     idx = 1.0 / dx
     idy = 1.0 / dy
+    U0 = np.uint64(0)
+    U1 = np.uint64(1)
+    U2 = np.uint64(2)
+    li = lj = U0
+    have = False
     for p in range(pos.shape[0]):
         fx = (pos[p, 0] - gx0) * idx
         fy = (pos[p, 1] - gy0) * idy
+        ci = np.uint64(fx)      # the cell (fx, fy >= 0 inside the local box)
+        cj = np.uint64(fy)
+        if ci != li or cj != lj or not have:
+            # a particle reaches the nodes cell - 1 ... cell + 2: the stencil from its base node (cell - 1 or
+            # cell), the spread's _w2pair from floor(f - e - 0.5) >= cell - 1 to at most cell + 2
+            _mark(tiles, cj - U1 if cj > U0 else cj, cj + U2, ci - U1 if ci > U0 else ci, ci + U2)
+            li = ci
+            lj = cj
+            have = True
         bi, wx, dwx = _w2(fx)
         bj, wy, dwy = _w2(fy)
         m = mass[p]
@@ -288,56 +323,75 @@ def p2g_o2(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy, grid, spread_
 
 
 # --- nodal update ------------------------------------------------------------------------------------------
+# (the node loops of grid_update and update_peaks are written out: a helper inlined per node made them 10x
+# slower, its arrays reference-counted per call)
 @_jit
 def grid_update(grid, slope, hessian, nodes, j0, i0, dt, g, rho, model, mu, xi, tau_y, eta, n_hb, curvature,
-                inv_cell):
+                inv_cell, tiles):
+    """The nodal update of every node of the marked tiles (``tiles[tj, ti] != 0``, see :data:`TILE_SHIFT`);
+    the nodes of other tiles are not written."""
     ny, nx = grid.shape[0], grid.shape[1]
-    for j in range(ny):
-        for i in range(nx):
-            m = grid[j, i, 0]
-            if m <= 0.0:
-                for k in range(5):
-                    nodes[j, i, k] = 0.0
+    j0u = np.uint64(j0)
+    i0u = np.uint64(i0)
+    t = 1 << TILE_SHIFT
+    nt = tiles.shape[1]
+    for tj in range(tiles.shape[0]):
+        ti = 0
+        while ti < nt:          # each run of marked tiles along a row of tiles as one stretch of nodes
+            if tiles[tj, ti] == 0:
+                ti += 1
                 continue
-            nodes[j, i, 4] = grid[j, i, 5] * inv_cell
-            vx0 = grid[j, i, 1] / m
-            vy0 = grid[j, i, 2] / m
-            sx = slope[j0 + j, i0 + i, 0]
-            sy = slope[j0 + j, i0 + i, 1]
-            inv = 1.0 / (1.0 + sx * sx + sy * sy)
-            kappa = 0.0
-            if curvature:
-                kappa = (vx0 * vx0 * hessian[j0 + j, i0 + i, 0] + 2 * vx0 * vy0 * hessian[j0 + j, i0 + i, 1]
-                         + vy0 * vy0 * hessian[j0 + j, i0 + i, 2])
-            gn = max(g + kappa, 0.0)
-            ax = grid[j, i, 3] / m
-            ay = grid[j, i, 4] / m
-            adz = ax * sx + ay * sy
-            ax = ax - (adz + g) * sx * inv
-            ay = ay - (adz + g) * sy * inv
-            ux = vx0 + dt * ax
-            uy = vy0 + dt * ay
-            if model != FRICTIONLESS:
-                cos_t = math.sqrt(inv)
-                ga = grid[j, i, 6]
-                hn = grid[j, i, 5] / ga * cos_t if ga > 0.0 else 0.0
-                w = ux * sx + uy * sy
-                V = math.sqrt(ux * ux + uy * uy + w * w)
-                if V > 0.0:
-                    if model == COULOMB or model == VOELLMY:
-                        a0 = mu * gn * cos_t
-                    else:
-                        a0 = tau_y / (rho * max(hn, H_DRY))
-                    if hn < H_DRY and model != COULOMB:
-                        Vn = max(V - dt * a0, 0.0)
-                    else:
-                        Vn = _resist(V, dt, a0, model, xi, eta, n_hb, rho, max(hn, H_DRY), g)
-                    ux *= Vn / V
-                    uy *= Vn / V
-            nodes[j, i, 0] = ux
-            nodes[j, i, 1] = uy
-            nodes[j, i, 2] = ux - vx0
-            nodes[j, i, 3] = uy - vy0
+            te = ti + 1
+            while te < nt and tiles[tj, te] != 0:
+                te += 1
+            # unsigned node indices: no negative-index wrap-around test per access (see g2p_o1)
+            for j in range(np.uint64(tj * t), np.uint64(min(tj * t + t, ny))):
+                for i in range(np.uint64(ti * t), np.uint64(min(te * t, nx))):
+                    m = grid[j, i, 0]
+                    if m <= 0.0:
+                        for k in range(5):
+                            nodes[j, i, k] = 0.0
+                        continue
+                    nodes[j, i, 4] = grid[j, i, 5] * inv_cell
+                    vx0 = grid[j, i, 1] / m
+                    vy0 = grid[j, i, 2] / m
+                    sx = slope[j0u + j, i0u + i, 0]
+                    sy = slope[j0u + j, i0u + i, 1]
+                    inv = 1.0 / (1.0 + sx * sx + sy * sy)
+                    kappa = 0.0
+                    if curvature:
+                        kappa = (vx0 * vx0 * hessian[j0u + j, i0u + i, 0] + 2 * vx0 * vy0 * hessian[j0u + j, i0u + i, 1]
+                                 + vy0 * vy0 * hessian[j0u + j, i0u + i, 2])
+                    gn = max(g + kappa, 0.0)
+                    ax = grid[j, i, 3] / m
+                    ay = grid[j, i, 4] / m
+                    adz = ax * sx + ay * sy
+                    ax = ax - (adz + g) * sx * inv
+                    ay = ay - (adz + g) * sy * inv
+                    ux = vx0 + dt * ax
+                    uy = vy0 + dt * ay
+                    if model != FRICTIONLESS:
+                        cos_t = math.sqrt(inv)
+                        ga = grid[j, i, 6]
+                        hn = grid[j, i, 5] / ga * cos_t if ga > 0.0 else 0.0
+                        w = ux * sx + uy * sy
+                        V = math.sqrt(ux * ux + uy * uy + w * w)
+                        if V > 0.0:
+                            if model == COULOMB or model == VOELLMY:
+                                a0 = mu * gn * cos_t
+                            else:
+                                a0 = tau_y / (rho * max(hn, H_DRY))
+                            if hn < H_DRY and model != COULOMB:
+                                Vn = max(V - dt * a0, 0.0)
+                            else:
+                                Vn = _resist(V, dt, a0, model, xi, eta, n_hb, rho, max(hn, H_DRY), g)
+                            ux *= Vn / V
+                            uy *= Vn / V
+                    nodes[j, i, 0] = ux
+                    nodes[j, i, 1] = uy
+                    nodes[j, i, 2] = ux - vx0
+                    nodes[j, i, 3] = uy - vy0
+            ti = te
 
 
 # --- G2P (+ accounting) ------------------------------------------------------------------------------------
@@ -639,30 +693,47 @@ def g2p_o2(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0,
 
 # --- peak fields -------------------------------------------------------------------------------------------
 @_jit
-def update_peaks(grid, nodes, slope, thickness, speed, pressure, arrival, j0, i0, cell_area, rho, threshold, time):
+def update_peaks(grid, nodes, slope, thickness, speed, pressure, arrival, j0, i0, cell_area, rho, threshold, time,
+                 tiles):
+    """The peak fields' update from the nodes of the marked tiles (see :func:`grid_update`)."""
     ny, nx = grid.shape[0], grid.shape[1]
-    for j in range(ny):
-        for i in range(nx):
-            vol = grid[j, i, 5]
-            if vol <= 0.0:        # no material (most of a spread flow's box): neither peak nor arrival can change
+    j0u = np.uint64(j0)
+    i0u = np.uint64(i0)
+    t = 1 << TILE_SHIFT
+    nt = tiles.shape[1]
+    for tj in range(tiles.shape[0]):
+        ti = 0
+        while ti < nt:          # each run of marked tiles along a row of tiles as one stretch of nodes
+            if tiles[tj, ti] == 0:
+                ti += 1
                 continue
-            h = vol / cell_area
-            J = j0 + j
-            I = i0 + i
-            if h > thickness[J, I]:
-                thickness[J, I] = h
-            if h >= threshold:
-                ux = nodes[j, i, 0]
-                uy = nodes[j, i, 1]
-                w = ux * slope[J, I, 0] + uy * slope[J, I, 1]     # along the surface
-                v2 = ux * ux + uy * uy + w * w
-                v = math.sqrt(v2)
-                if v > speed[J, I]:
-                    speed[J, I] = v
-                if rho * v2 > pressure[J, I]:
-                    pressure[J, I] = rho * v2
-                if not math.isfinite(arrival[J, I]):
-                    arrival[J, I] = time
+            te = ti + 1
+            while te < nt and tiles[tj, te] != 0:
+                te += 1
+            # unsigned node indices: no negative-index wrap-around test per access (see g2p_o1)
+            for j in range(np.uint64(tj * t), np.uint64(min(tj * t + t, ny))):
+                for i in range(np.uint64(ti * t), np.uint64(min(te * t, nx))):
+                    vol = grid[j, i, 5]
+                    if vol <= 0.0:        # no material: neither peak nor arrival can change
+                        continue
+                    h = vol / cell_area
+                    J = j0u + j
+                    I = i0u + i
+                    if h > thickness[J, I]:
+                        thickness[J, I] = h
+                    if h >= threshold:
+                        ux = nodes[j, i, 0]
+                        uy = nodes[j, i, 1]
+                        w = ux * slope[J, I, 0] + uy * slope[J, I, 1]     # along the surface
+                        v2 = ux * ux + uy * uy + w * w
+                        v = math.sqrt(v2)
+                        if v > speed[J, I]:
+                            speed[J, I] = v
+                        if rho * v2 > pressure[J, I]:
+                            pressure[J, I] = rho * v2
+                        if not math.isfinite(arrival[J, I]):
+                            arrival[J, I] = time
+            ti = te
 
 
 # --- reductions without a G2P (first step, restart) ----------------------------------

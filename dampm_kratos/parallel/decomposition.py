@@ -151,6 +151,12 @@ class Decomposition:
     def ghost_fill(self, block: np.ndarray, box):
         raise NotImplementedError
 
+    def mark_exchanged(self, tiles: np.ndarray, box, tile: int):
+        """Mark in ``tiles`` (one entry per ``tile x tile`` nodes of the local box ``box``) the tiles of every
+        node that :meth:`halo_sum` or :meth:`ghost_fill` reads or writes, so that the grid update (which
+        visits only marked tiles) updates them whatever this rank's own particles reached."""
+        raise NotImplementedError
+
     def migrate(self, send: list) -> list:
         raise NotImplementedError
 
@@ -183,6 +189,9 @@ class SerialDecomposition(Decomposition):
         return None
 
     def ghost_fill(self, block, box):
+        return None
+
+    def mark_exchanged(self, tiles, box, tile):
         return None
 
     def migrate(self, send):
@@ -282,6 +291,27 @@ class MPIDecomposition(Decomposition):
         self._MPI.Request.Waitall(reqs)
         for sl, r in recv:
             block[sl] = r
+
+    def mark_exchanged(self, tiles, box, tile):
+        """The nodes ``[lo - HALO, lo + HALO)`` and ``[hi - HALO, hi + HALO)`` along the strip axis, where a
+        neighbour exists (see :meth:`Decomposition.mark_exchanged`)."""
+        j0, i0, ny, nx = box
+        lo, hi = self.own_range()
+        off, n = (i0, nx) if self.axis == 0 else (j0, ny)
+        spans = []
+        if self.rank > 0:
+            spans.append((lo - HALO, lo + HALO))
+        if self.rank < self.size - 1:
+            spans.append((hi - HALO, hi + HALO))
+        for a, b in spans:
+            a, b = max(a - off, 0), min(b - off, n)
+            if b <= a:
+                continue
+            t0, t1 = a // tile, (b - 1) // tile + 1
+            if self.axis == 0:
+                tiles[:, t0:t1] = 1
+            else:
+                tiles[t0:t1, :] = 1
 
     def migrate(self, send):
         """Exchange particles: ``send[r]`` (a dict of arrays, or None) goes to rank r; returns the dicts
