@@ -514,9 +514,10 @@ def _tile_of_nodes(s):
 @pytest.mark.parametrize("order", ORDERS)
 @pytest.mark.parametrize("seed", SEEDS)
 @pytest.mark.parametrize("few", [False, True])
-def test_p2g_marks_every_tile_it_deposits_in(seed, order, few):
+def test_p2g_marks_every_tile_it_deposits_in(seed, order, few, monkeypatch):
     """Every tile holding a node P2G wrote (the quadratic spread's 4 x 4 included) is marked, and no tile
-    beyond the particles' reach (their cell -1 .. +2) is."""
+    beyond the particles' base node -1 .. +3 is (marking forced for any density here)."""
+    monkeypatch.setattr(mpm, "SPARSE_BELOW", 1e9)
     s = State(seed + 300, order, n=6 if few else 400)
     tiles = mpm.new_tiles(s.ny, s.nx)
     g = s.block(7)
@@ -524,14 +525,27 @@ def test_p2g_marks_every_tile_it_deposits_in(seed, order, few):
             order=s.order, tiles=tiles)
     want = _tile_of_nodes(s)
     assert np.all(tiles[want] == 1), "a tile with deposits is not marked"
-    # the marks' reach: the tiles of nodes cell - 1 .. cell + 2 of some particle
+    # the marks' reach: the tiles of nodes base - 1 .. base + 3 of some particle (base: the quadratic
+    # stencil's first node, the linear's cell; the reach itself is cell - 1 .. cell + 2)
     t = mpm.TILE
     reach = np.zeros(tiles.shape, bool)
-    ci = np.floor((s.pos[:, 0] - s.gx0) / s.dx).astype(int)
-    cj = np.floor((s.pos[:, 1] - s.gy0) / s.dy).astype(int)
-    for a, b in zip(cj, ci):
-        reach[max(a - 1, 0) // t:min(a + 2, s.ny - 1) // t + 1, max(b - 1, 0) // t:min(b + 2, s.nx - 1) // t + 1] = True
+    shift = 0.5 if order == 2 else 0.0
+    bi = np.floor((s.pos[:, 0] - s.gx0) / s.dx - shift).astype(int)
+    bj = np.floor((s.pos[:, 1] - s.gy0) / s.dy - shift).astype(int)
+    for a, b in zip(bj, bi):
+        reach[max(a - 1, 0) // t:min(a + 3, s.ny - 1) // t + 1, max(b - 1, 0) // t:min(b + 3, s.nx - 1) // t + 1] = True
     assert np.all(reach[tiles == 1]), "a tile beyond every particle's reach is marked"
+
+
+@pytest.mark.parametrize("order", ORDERS)
+def test_p2g_marks_a_dense_box_whole(order):
+    """At least :data:`~dampm_kratos.kernels.mpm.SPARSE_BELOW` particles per node: every tile marked."""
+    s = State(7, order, n=4000)
+    assert len(s.pos) >= mpm.SPARSE_BELOW * s.ny * s.nx
+    tiles = mpm.new_tiles(s.ny, s.nx)
+    mpm.p2g(s.pos, s.vel, s.mass, s.volume, s.area, s.stress, s.block(7), gx0=s.gx0, gy0=s.gy0, dx=s.dx, dy=s.dy,
+            order=order, tiles=tiles)
+    assert np.all(tiles == 1)
 
 
 @pytest.mark.parametrize("seed", SEEDS)

@@ -587,10 +587,16 @@ def all_tiles(grid):
     return np.ones(new_tiles(grid.shape[0], grid.shape[1]).shape, dtype=np.uint8)
 
 
+#: P2G marks tiles only in boxes with fewer particles than this per node; a denser box is marked whole
+#: (then nearly every tile holds material anyway, and the marking would cost ~3 % of the step: RESULTS.md)
+SPARSE_BELOW = 1.0
+
+
 def p2g(pos, vel, mass, volume, area, stress, grid, *, gx0, gy0, dx, dy, order, tiles=None):
     """Compiled :func:`p2g_reference`; marks in ``tiles`` (:func:`new_tiles`, optional) every tile holding a
     node a particle can reach (the quadratic basis: its cell −1 … +2 along each axis, the spread included;
-    the linear: the cell's corners).
+    the linear: the cell's corners) — in a box of fewer than :data:`SPARSE_BELOW` particles per node; a
+    denser box has every tile marked.
 
     Returns, for the linear basis, the number of runs of consecutive particles in one cell (the kernel
     keeps a run's corner sums in registers; nothing reorders the particles, so this is a diagnostic of
@@ -598,11 +604,14 @@ def p2g(pos, vel, mass, volume, area, stress, grid, *, gx0, gy0, dx, dy, order, 
     """
     if tiles is None:
         tiles = new_tiles(grid.shape[0], grid.shape[1])
+    mark = len(pos) < SPARSE_BELOW * grid.shape[0] * grid.shape[1]
+    if not mark:
+        tiles.fill(1)
     if order != 1:
         return _c.p2g_o2(pos, vel, mass, volume, area, stress, float(gx0), float(gy0), float(dx), float(dy), grid,
-                         spread_min_area(dx, dy), tiles)
+                         spread_min_area(dx, dy), tiles, mark)
     f = _c.p2g_o1
-    return f(pos, vel, mass, volume, area, stress, float(gx0), float(gy0), float(dx), float(dy), grid, tiles)
+    return f(pos, vel, mass, volume, area, stress, float(gx0), float(gy0), float(dx), float(dy), grid, tiles, mark)
 
 
 def grid_update(grid, slope, hessian, nodes, *, j0, i0, dt, g, dx, dy, rho, model, mu, xi, tau_y, eta, n_hb,

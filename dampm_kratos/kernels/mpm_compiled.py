@@ -130,7 +130,7 @@ def _flush_o1(grid, j, i, idx, idy, m00, m10, m01, m11, u00, u10, u01, u11, v00,
 
 
 @_jit
-def p2g_o1(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy, grid, tiles):
+def p2g_o1(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy, grid, tiles, mark):
     """Linear P2G, accumulating runs of consecutive particles in one cell in registers.
 
     The four corner sums of the 7 fields of a cell are kept in scalars while the particles stay in that
@@ -166,7 +166,8 @@ def p2g_o1(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy, grid, tiles):
             cj = bj
             have = True
             runs += 1
-            _mark(tiles, bj, bj + np.uint64(1), bi, bi + np.uint64(1))
+            if mark:
+                _mark(tiles, bj, bj + np.uint64(1), bi, bi + np.uint64(1))
         tx = fx - bi
         ty = fy - bj
         w00 = (1.0 - tx) * (1.0 - ty)
@@ -236,7 +237,7 @@ def _w2pair(f, e):
 
 
 @_jit
-def p2g_o2(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy, grid, spread_min_area, tiles):
+def p2g_o2(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy, grid, spread_min_area, tiles, mark):
     """Quadratic P2G: mass, momentum and forces at the particle, volume and area averaged over the four
     points ``x ± ex dx ± ey dy`` of the column's extent (``mpm.spread_half_width``).
 
@@ -245,29 +246,28 @@ def p2g_o2(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy, grid, spread_
     ``w + ½ e² w''`` with ``w'' = (1, −2, 1)``: the volume then goes to the same 3 x 3 nodes in the same
     pass; otherwise a second pass spreads it over the (at most 4 x 4) nodes the two points reach.
     Columns of area below ``spread_min_area`` [m²] are point-sampled (``mpm.SPREAD_MIN``). The tiles of
-    the nodes a particle can reach (its cell -1 to +2, the spread included) are marked in ``tiles``, once
-    per run of particles in one cell."""
+    the nodes a particle can reach (its cell -1 to +2, the spread included; marked as its base node -1 to
+    +3) are marked in ``tiles`` when ``mark``, once per run of particles with one base node."""
     idx = 1.0 / dx
     idy = 1.0 / dy
     U0 = np.uint64(0)
     U1 = np.uint64(1)
-    U2 = np.uint64(2)
+    U3 = np.uint64(3)
     li = lj = U0
     have = False
     for p in range(pos.shape[0]):
         fx = (pos[p, 0] - gx0) * idx
         fy = (pos[p, 1] - gy0) * idy
-        ci = np.uint64(fx)      # the cell (fx, fy >= 0 inside the local box)
-        cj = np.uint64(fy)
-        if ci != li or cj != lj or not have:
-            # a particle reaches the nodes cell - 1 ... cell + 2: the stencil from its base node (cell - 1 or
-            # cell), the spread's _w2pair from floor(f - e - 0.5) >= cell - 1 to at most cell + 2
-            _mark(tiles, cj - U1 if cj > U0 else cj, cj + U2, ci - U1 if ci > U0 else ci, ci + U2)
-            li = ci
-            lj = cj
-            have = True
         bi, wx, dwx = _w2(fx)
         bj, wy, dwy = _w2(fy)
+        if mark and (bi != li or bj != lj or not have):
+            # a particle reaches the nodes cell - 1 ... cell + 2 (the stencil from its base node, cell - 1 or
+            # cell; the spread's _w2pair from floor(f - e - 0.5) >= cell - 1 to at most cell + 2), within
+            # base - 1 ... base + 3 (one node more than needed for every base: no cell to compute)
+            _mark(tiles, bj - U1 if bj > U0 else bj, bj + U3, bi - U1 if bi > U0 else bi, bi + U3)
+            li = bi
+            lj = bj
+            have = True
         m = mass[p]
         mvx = m * vel[p, 0]
         mvy = m * vel[p, 1]
