@@ -1,10 +1,9 @@
 """The step visits only the tiles of nodes the particles reach (:data:`dampm_kratos.kernels.mpm.TILE`).
 
-P2G zeroes and sums only the tiles it marks, the grid update and the peak fields skip the others, and a
-step's grid and node blocks are left uninitialised there (``solver._new_block``). Shown here: a spreading
-pile on a slope, stepped with those blocks filled with NaN instead, gives bit for bit the state, the peaks
-and the time series of blocks filled with zeros — nothing reads a node outside the marked tiles — while
-many tiles are skipped; both bases, the marking
+The grid update and the peak fields skip the tiles P2G did not mark, and the node block of a step is left
+uninitialised there (``solver._new_nodes``). Shown here: a spreading pile on a slope, stepped with that block
+filled with NaN instead, gives bit for bit the state, the peaks and the time series of a block filled with
+zeros — G2P reads no node outside the marked tiles — while many tiles are skipped; both bases, the marking
 forced at every density (by default a box of one particle per node or more is marked whole).
 (Several ranks, where the halo exchanges' tiles are marked as well, are covered by tests/test_mpi.py, whose
 runs on 2 and 4 ranks must match the one-rank run.)
@@ -39,7 +38,7 @@ def _pile(order):
 
 
 def _run(order, fill, monkeypatch, steps=150):
-    monkeypatch.setattr(solver_module, "_new_block", lambda shape: np.full(shape, fill))
+    monkeypatch.setattr(solver_module, "_new_nodes", lambda shape: np.full(shape, fill))
     monkeypatch.setattr(mpm, "SPARSE_BELOW", 1e9)      # mark tiles at any density (the path under test)
     marked = []
     real = mpm.grid_update

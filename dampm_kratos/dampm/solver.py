@@ -109,9 +109,9 @@ def init_footprints(parts):
         fp[unset, 3] = half
 
 
-def _new_block(shape):
-    """A step's grid or node block, uninitialised: P2G zeroes and fills the marked tiles' nodes, the grid
-    update writes every node of them, and nothing reads another (tests replace this by a NaN fill)."""
+def _new_nodes(shape):
+    """The step's node block, uninitialised: the grid update writes every node of the marked tiles, and G2P
+    reads no other (tests replace this by a NaN fill to show it)."""
     return np.empty(shape)
 
 
@@ -298,18 +298,17 @@ class Solver:
         self.box = box = self.balance.local_box(act)
         j0, i0, ny, nx = box
         gx0, gy0 = t.x0 + i0 * t.dx, t.y0 + j0 * t.dy
-        # the tiles of nodes the exchanges use and the particles reach: only their nodes are zeroed, summed,
-        # updated and read; the rest of a spread flow's box stays as np.empty left it (nothing reads it)
-        tiles = mpm.new_tiles(ny, nx)
-        grid = _new_block((ny, nx, len(mpm.GRID_FIELDS)))     # interleaved: one cache line per node
-        self.dec.mark_exchanged(tiles, box, mpm.TILE)
-        mpm.clear_tiles(grid, tiles)
+        grid = np.zeros((ny, nx, len(mpm.GRID_FIELDS)))     # interleaved: one cache line per node
         p = self.p
         pos, vel = p["position"], p["velocity"]
+        # the tiles of nodes the particles reach (and the exchanges use): only their nodes are updated and
+        # read; the rest of a spread flow's box stays as np.empty left it (G2P reads no node outside them)
+        tiles = mpm.new_tiles(ny, nx)
         mpm.p2g(pos, vel, p["mass"], p["volume"], p["area"], p["stress"], grid, gx0=gx0, gy0=gy0, dx=t.dx,
                 dy=t.dy, order=ph.order, tiles=tiles)
         self.dec.halo_sum(grid, box)
-        nodes = _new_block((ny, nx, len(mpm.NODE_FIELDS)))
+        self.dec.mark_exchanged(tiles, box, mpm.TILE)
+        nodes = _new_nodes((ny, nx, len(mpm.NODE_FIELDS)))
         mpm.grid_update(grid, tf.slope, tf.hessian, nodes, j0=j0, i0=i0, dt=dt, g=ph.g, dx=t.dx, dy=t.dy,
                         rho=ph.rho, model=ph.model, mu=ph.mu, xi=ph.xi, tau_y=ph.tau_y, eta=ph.eta, n_hb=ph.n_hb,
                         curvature=ph.curvature_friction, tiles=tiles)

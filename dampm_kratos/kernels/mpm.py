@@ -593,38 +593,25 @@ SPARSE_BELOW = 1.0
 
 
 def p2g(pos, vel, mass, volume, area, stress, grid, *, gx0, gy0, dx, dy, order, tiles=None):
-    """Compiled :func:`p2g_reference`, adding into ``grid``.
-
-    Without ``tiles`` every node of ``grid`` must hold a value (zeros, or earlier sums) and is added to. With
-    ``tiles`` (:func:`new_tiles`, a mark per :data:`TILE` x TILE nodes) only the nodes of the tiles marked on
-    entry must hold values: in a box of fewer than :data:`SPARSE_BELOW` particles per node every tile holding
-    a node a particle can reach (the quadratic basis: its cell −1 … +2 along each axis, the spread included;
-    the linear: the cell's corners) is marked, and zeroed when first reached, the other tiles' nodes left as
-    they were; a denser box is zeroed outside the marked tiles and marked whole. So ``grid`` may come from
-    ``np.empty``: the marked tiles then hold the sums, and nothing else may be read.
+    """Compiled :func:`p2g_reference`; marks in ``tiles`` (:func:`new_tiles`, optional) every tile holding a
+    node a particle can reach (the quadratic basis: its cell −1 … +2 along each axis, the spread included;
+    the linear: the cell's corners) — in a box of fewer than :data:`SPARSE_BELOW` particles per node; a
+    denser box has every tile marked.
 
     Returns, for the linear basis, the number of runs of consecutive particles in one cell (the kernel
     keeps a run's corner sums in registers; nothing reorders the particles, so this is a diagnostic of
     their order only), None for the quadratic basis.
     """
     if tiles is None:
-        tiles, mark = all_tiles(grid), False
-    else:
-        mark = len(pos) < SPARSE_BELOW * grid.shape[0] * grid.shape[1]
-        if not mark:
-            _c.clear_tiles(grid, tiles, False)
-            tiles.fill(1)
+        tiles = new_tiles(grid.shape[0], grid.shape[1])
+    mark = len(pos) < SPARSE_BELOW * grid.shape[0] * grid.shape[1]
+    if not mark:
+        tiles.fill(1)
     if order != 1:
         return _c.p2g_o2(pos, vel, mass, volume, area, stress, float(gx0), float(gy0), float(dx), float(dy), grid,
                          spread_min_area(dx, dy), tiles, mark)
     f = _c.p2g_o1
     return f(pos, vel, mass, volume, area, stress, float(gx0), float(gy0), float(dx), float(dy), grid, tiles, mark)
-
-
-def clear_tiles(grid, tiles):
-    """Zero the nodes of ``grid`` in the marked ``tiles`` (a mask marked before :func:`p2g` on an ``np.empty``
-    grid: those tiles must hold zeros)."""
-    _c.clear_tiles(grid, tiles, True)
 
 
 def grid_update(grid, slope, hessian, nodes, *, j0, i0, dt, g, dx, dy, rho, model, mu, xi, tau_y, eta, n_hb,

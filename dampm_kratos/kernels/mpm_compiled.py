@@ -79,45 +79,17 @@ def _w2(f):
 
 # --- P2G ---------------------------------------------------------------------------------------------------
 @_inline
-def _claim(tiles, grid, tj, ti):
-    """Mark tile ``(tj, ti)`` (unsigned), zeroing its nodes of ``grid`` if it was not marked yet."""
-    if tiles[tj, ti] == 0:
-        tiles[tj, ti] = 1
-        t = np.uint64(1 << TILE_SHIFT)
-        j1 = min(tj * t + t, np.uint64(grid.shape[0]))
-        i1 = min(ti * t + t, np.uint64(grid.shape[1]))
-        for j in range(tj * t, j1):
-            for i in range(ti * t, i1):
-                for k in range(grid.shape[2]):
-                    grid[j, i, k] = 0.0
-
-
-@_inline
-def _mark(tiles, grid, jlo, jhi, ilo, ihi):
-    """Claim the tiles of the node rectangle ``[jlo, jhi] x [ilo, ihi]`` (unsigned; at most 2 x 2 tiles)."""
+def _mark(tiles, jlo, jhi, ilo, ihi):
+    """Mark the tiles of the node rectangle ``[jlo, jhi] x [ilo, ihi]`` (unsigned; at most 2 x 2 tiles)."""
     sh = np.uint64(TILE_SHIFT)
     tj0 = jlo >> sh
     tj1 = min(jhi >> sh, np.uint64(tiles.shape[0] - 1))
     ti0 = ilo >> sh
     ti1 = min(ihi >> sh, np.uint64(tiles.shape[1] - 1))
-    _claim(tiles, grid, tj0, ti0)
-    _claim(tiles, grid, tj0, ti1)
-    _claim(tiles, grid, tj1, ti0)
-    _claim(tiles, grid, tj1, ti1)
-
-
-@_jit
-def clear_tiles(grid, tiles, marked):
-    """Zero the nodes of ``grid`` in the tiles marked (``marked``) or not marked (not ``marked``)."""
-    t = 1 << TILE_SHIFT
-    ny, nx = grid.shape[0], grid.shape[1]
-    for tj in range(tiles.shape[0]):
-        for ti in range(tiles.shape[1]):
-            if (tiles[tj, ti] != 0) == marked:
-                for j in range(tj * t, min(tj * t + t, ny)):
-                    for i in range(ti * t, min(ti * t + t, nx)):
-                        for k in range(grid.shape[2]):
-                            grid[j, i, k] = 0.0
+    tiles[tj0, ti0] = 1
+    tiles[tj0, ti1] = 1
+    tiles[tj1, ti0] = 1
+    tiles[tj1, ti1] = 1
 
 
 @numba.njit(cache=True, nogil=True, fastmath=FASTMATH)   # a call per cell change (numba cannot inline 31 args)
@@ -195,7 +167,7 @@ def p2g_o1(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy, grid, tiles, 
             have = True
             runs += 1
             if mark:
-                _mark(tiles, grid, bj, bj + np.uint64(1), bi, bi + np.uint64(1))
+                _mark(tiles, bj, bj + np.uint64(1), bi, bi + np.uint64(1))
         tx = fx - bi
         ty = fy - bj
         w00 = (1.0 - tx) * (1.0 - ty)
@@ -275,8 +247,7 @@ def p2g_o2(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy, grid, spread_
     pass; otherwise a second pass spreads it over the (at most 4 x 4) nodes the two points reach.
     Columns of area below ``spread_min_area`` [m²] are point-sampled (``mpm.SPREAD_MIN``). The tiles of
     the nodes a particle can reach (its cell -1 to +2, the spread included; marked as its base node -1 to
-    +3) are claimed in ``tiles`` when ``mark`` (zeroed in ``grid`` when first reached: see mpm.p2g), once per
-    run of particles with one base node."""
+    +3) are marked in ``tiles`` when ``mark``, once per run of particles with one base node."""
     idx = 1.0 / dx
     idy = 1.0 / dy
     U0 = np.uint64(0)
@@ -293,7 +264,7 @@ def p2g_o2(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy, grid, spread_
             # a particle reaches the nodes cell - 1 ... cell + 2 (the stencil from its base node, cell - 1 or
             # cell; the spread's _w2pair from floor(f - e - 0.5) >= cell - 1 to at most cell + 2), within
             # base - 1 ... base + 3 (one node more than needed for every base: no cell to compute)
-            _mark(tiles, grid, bj - U1 if bj > U0 else bj, bj + U3, bi - U1 if bi > U0 else bi, bi + U3)
+            _mark(tiles, bj - U1 if bj > U0 else bj, bj + U3, bi - U1 if bi > U0 else bi, bi + U3)
             li = bi
             lj = bj
             have = True
