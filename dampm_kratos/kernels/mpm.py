@@ -584,7 +584,7 @@ def new_tiles(ny, nx):
 
 def all_tiles(grid):
     """Every tile of ``grid``'s box marked (the references' whole-box semantics)."""
-    return np.ones(new_tiles(grid.shape[0], grid.shape[1]).shape, dtype=np.uint8)
+    return np.ones_like(new_tiles(grid.shape[0], grid.shape[1]))
 
 
 #: P2G marks tiles only in boxes with fewer particles than this per node; a denser box is marked whole
@@ -602,11 +602,12 @@ def p2g(pos, vel, mass, volume, area, stress, grid, *, gx0, gy0, dx, dy, order, 
     keeps a run's corner sums in registers; nothing reorders the particles, so this is a diagnostic of
     their order only), None for the quadratic basis.
     """
-    if tiles is None:
-        tiles = new_tiles(grid.shape[0], grid.shape[1])
-    mark = len(pos) < SPARSE_BELOW * grid.shape[0] * grid.shape[1]
-    if not mark:
-        tiles.fill(1)
+    if tiles is None:                    # no mask asked for: nothing to mark
+        tiles, mark = all_tiles(grid), False
+    else:
+        mark = len(pos) < SPARSE_BELOW * grid.shape[0] * grid.shape[1]
+        if not mark:
+            tiles.fill(1)
     if order != 1:
         return _c.p2g_o2(pos, vel, mass, volume, area, stress, float(gx0), float(gy0), float(dx), float(dy), grid,
                          spread_min_area(dx, dy), tiles, mark)

@@ -323,6 +323,33 @@ def p2g_o2(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy, grid, spread_
 
 
 # --- nodal update ------------------------------------------------------------------------------------------
+@_jit
+def tile_stretches(tiles, ny, nx):
+    """The marked tiles of a box of ``ny x nx`` nodes as stretches of nodes, one per run of marked tiles
+    along a row of tiles: rows ``(j_lo, j_hi, i_lo, i_hi)``, half-open, uint64 (unsigned node indices give no
+    negative-index wrap-around test per access, see g2p_o1)."""
+    t = 1 << TILE_SHIFT
+    ntj, nti = tiles.shape[0], tiles.shape[1]
+    out = np.empty((ntj * ((nti + 1) // 2), 4), np.uint64)
+    k = 0
+    for tj in range(ntj):
+        ti = 0
+        while ti < nti:
+            if tiles[tj, ti] == 0:
+                ti += 1
+                continue
+            te = ti + 1
+            while te < nti and tiles[tj, te] != 0:
+                te += 1
+            out[k, 0] = tj * t
+            out[k, 1] = min(tj * t + t, ny)
+            out[k, 2] = ti * t
+            out[k, 3] = min(te * t, nx)
+            k += 1
+            ti = te
+    return out[:k]
+
+
 # (the node loops of grid_update and update_peaks are written out: a helper inlined per node made them 10x
 # slower, its arrays reference-counted per call)
 @_jit
@@ -330,68 +357,56 @@ def grid_update(grid, slope, hessian, nodes, j0, i0, dt, g, rho, model, mu, xi, 
                 inv_cell, tiles):
     """The nodal update of every node of the marked tiles (``tiles[tj, ti] != 0``, see :data:`TILE_SHIFT`);
     the nodes of other tiles are not written."""
-    ny, nx = grid.shape[0], grid.shape[1]
     j0u = np.uint64(j0)
     i0u = np.uint64(i0)
-    t = 1 << TILE_SHIFT
-    nt = tiles.shape[1]
-    for tj in range(tiles.shape[0]):
-        ti = 0
-        while ti < nt:          # each run of marked tiles along a row of tiles as one stretch of nodes
-            if tiles[tj, ti] == 0:
-                ti += 1
-                continue
-            te = ti + 1
-            while te < nt and tiles[tj, te] != 0:
-                te += 1
-            # unsigned node indices: no negative-index wrap-around test per access (see g2p_o1)
-            for j in range(np.uint64(tj * t), np.uint64(min(tj * t + t, ny))):
-                for i in range(np.uint64(ti * t), np.uint64(min(te * t, nx))):
-                    m = grid[j, i, 0]
-                    if m <= 0.0:
-                        for k in range(5):
-                            nodes[j, i, k] = 0.0
-                        continue
-                    nodes[j, i, 4] = grid[j, i, 5] * inv_cell
-                    vx0 = grid[j, i, 1] / m
-                    vy0 = grid[j, i, 2] / m
-                    sx = slope[j0u + j, i0u + i, 0]
-                    sy = slope[j0u + j, i0u + i, 1]
-                    inv = 1.0 / (1.0 + sx * sx + sy * sy)
-                    kappa = 0.0
-                    if curvature:
-                        kappa = (vx0 * vx0 * hessian[j0u + j, i0u + i, 0] + 2 * vx0 * vy0 * hessian[j0u + j, i0u + i, 1]
-                                 + vy0 * vy0 * hessian[j0u + j, i0u + i, 2])
-                    gn = max(g + kappa, 0.0)
-                    ax = grid[j, i, 3] / m
-                    ay = grid[j, i, 4] / m
-                    adz = ax * sx + ay * sy
-                    ax = ax - (adz + g) * sx * inv
-                    ay = ay - (adz + g) * sy * inv
-                    ux = vx0 + dt * ax
-                    uy = vy0 + dt * ay
-                    if model != FRICTIONLESS:
-                        cos_t = math.sqrt(inv)
-                        ga = grid[j, i, 6]
-                        hn = grid[j, i, 5] / ga * cos_t if ga > 0.0 else 0.0
-                        w = ux * sx + uy * sy
-                        V = math.sqrt(ux * ux + uy * uy + w * w)
-                        if V > 0.0:
-                            if model == COULOMB or model == VOELLMY:
-                                a0 = mu * gn * cos_t
-                            else:
-                                a0 = tau_y / (rho * max(hn, H_DRY))
-                            if hn < H_DRY and model != COULOMB:
-                                Vn = max(V - dt * a0, 0.0)
-                            else:
-                                Vn = _resist(V, dt, a0, model, xi, eta, n_hb, rho, max(hn, H_DRY), g)
-                            ux *= Vn / V
-                            uy *= Vn / V
-                    nodes[j, i, 0] = ux
-                    nodes[j, i, 1] = uy
-                    nodes[j, i, 2] = ux - vx0
-                    nodes[j, i, 3] = uy - vy0
-            ti = te
+    stretches = tile_stretches(tiles, grid.shape[0], grid.shape[1])
+    for r in range(stretches.shape[0]):
+        for j in range(stretches[r, 0], stretches[r, 1]):
+            for i in range(stretches[r, 2], stretches[r, 3]):
+                m = grid[j, i, 0]
+                if m <= 0.0:
+                    for k in range(5):
+                        nodes[j, i, k] = 0.0
+                    continue
+                nodes[j, i, 4] = grid[j, i, 5] * inv_cell
+                vx0 = grid[j, i, 1] / m
+                vy0 = grid[j, i, 2] / m
+                sx = slope[j0u + j, i0u + i, 0]
+                sy = slope[j0u + j, i0u + i, 1]
+                inv = 1.0 / (1.0 + sx * sx + sy * sy)
+                kappa = 0.0
+                if curvature:
+                    kappa = (vx0 * vx0 * hessian[j0u + j, i0u + i, 0] + 2 * vx0 * vy0 * hessian[j0u + j, i0u + i, 1]
+                             + vy0 * vy0 * hessian[j0u + j, i0u + i, 2])
+                gn = max(g + kappa, 0.0)
+                ax = grid[j, i, 3] / m
+                ay = grid[j, i, 4] / m
+                adz = ax * sx + ay * sy
+                ax = ax - (adz + g) * sx * inv
+                ay = ay - (adz + g) * sy * inv
+                ux = vx0 + dt * ax
+                uy = vy0 + dt * ay
+                if model != FRICTIONLESS:
+                    cos_t = math.sqrt(inv)
+                    ga = grid[j, i, 6]
+                    hn = grid[j, i, 5] / ga * cos_t if ga > 0.0 else 0.0
+                    w = ux * sx + uy * sy
+                    V = math.sqrt(ux * ux + uy * uy + w * w)
+                    if V > 0.0:
+                        if model == COULOMB or model == VOELLMY:
+                            a0 = mu * gn * cos_t
+                        else:
+                            a0 = tau_y / (rho * max(hn, H_DRY))
+                        if hn < H_DRY and model != COULOMB:
+                            Vn = max(V - dt * a0, 0.0)
+                        else:
+                            Vn = _resist(V, dt, a0, model, xi, eta, n_hb, rho, max(hn, H_DRY), g)
+                        ux *= Vn / V
+                        uy *= Vn / V
+                nodes[j, i, 0] = ux
+                nodes[j, i, 1] = uy
+                nodes[j, i, 2] = ux - vx0
+                nodes[j, i, 3] = uy - vy0
 
 
 # --- G2P (+ accounting) ------------------------------------------------------------------------------------
@@ -696,44 +711,32 @@ def g2p_o2(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0,
 def update_peaks(grid, nodes, slope, thickness, speed, pressure, arrival, j0, i0, cell_area, rho, threshold, time,
                  tiles):
     """The peak fields' update from the nodes of the marked tiles (see :func:`grid_update`)."""
-    ny, nx = grid.shape[0], grid.shape[1]
     j0u = np.uint64(j0)
     i0u = np.uint64(i0)
-    t = 1 << TILE_SHIFT
-    nt = tiles.shape[1]
-    for tj in range(tiles.shape[0]):
-        ti = 0
-        while ti < nt:          # each run of marked tiles along a row of tiles as one stretch of nodes
-            if tiles[tj, ti] == 0:
-                ti += 1
-                continue
-            te = ti + 1
-            while te < nt and tiles[tj, te] != 0:
-                te += 1
-            # unsigned node indices: no negative-index wrap-around test per access (see g2p_o1)
-            for j in range(np.uint64(tj * t), np.uint64(min(tj * t + t, ny))):
-                for i in range(np.uint64(ti * t), np.uint64(min(te * t, nx))):
-                    vol = grid[j, i, 5]
-                    if vol <= 0.0:        # no material: neither peak nor arrival can change
-                        continue
-                    h = vol / cell_area
-                    J = j0u + j
-                    I = i0u + i
-                    if h > thickness[J, I]:
-                        thickness[J, I] = h
-                    if h >= threshold:
-                        ux = nodes[j, i, 0]
-                        uy = nodes[j, i, 1]
-                        w = ux * slope[J, I, 0] + uy * slope[J, I, 1]     # along the surface
-                        v2 = ux * ux + uy * uy + w * w
-                        v = math.sqrt(v2)
-                        if v > speed[J, I]:
-                            speed[J, I] = v
-                        if rho * v2 > pressure[J, I]:
-                            pressure[J, I] = rho * v2
-                        if not math.isfinite(arrival[J, I]):
-                            arrival[J, I] = time
-            ti = te
+    stretches = tile_stretches(tiles, grid.shape[0], grid.shape[1])
+    for r in range(stretches.shape[0]):
+        for j in range(stretches[r, 0], stretches[r, 1]):
+            for i in range(stretches[r, 2], stretches[r, 3]):
+                vol = grid[j, i, 5]
+                if vol <= 0.0:        # no material: neither peak nor arrival can change
+                    continue
+                h = vol / cell_area
+                J = j0u + j
+                I = i0u + i
+                if h > thickness[J, I]:
+                    thickness[J, I] = h
+                if h >= threshold:
+                    ux = nodes[j, i, 0]
+                    uy = nodes[j, i, 1]
+                    w = ux * slope[J, I, 0] + uy * slope[J, I, 1]     # along the surface
+                    v2 = ux * ux + uy * uy + w * w
+                    v = math.sqrt(v2)
+                    if v > speed[J, I]:
+                        speed[J, I] = v
+                    if rho * v2 > pressure[J, I]:
+                        pressure[J, I] = rho * v2
+                    if not math.isfinite(arrival[J, I]):
+                        arrival[J, I] = time
 
 
 # --- reductions without a G2P (first step, restart) ----------------------------------
