@@ -74,6 +74,8 @@ def _kernels_the_tiny_case_skips():
 
 
 def main(argv=None) -> int:
+    import os
+    os.environ["DAMPM_AOT"] = "0"         # the chain below runs numba's JIT: it records the signatures to build
     from .chain import Chain
     from .config.chain import ChainCase
     from .io.atomic import write_text
@@ -88,6 +90,18 @@ def main(argv=None) -> int:
             Chain(case, Path(tmp) / f"out{k}", stages=None if k == 0 else ["run"]).run()
         _kernels_the_tiny_case_skips()
     print(f"dampm-kratos: numba kernels compiled and cached in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    if "--no-aot" in (argv or []):
+        return 0
+    from .kernels import aot
+    t1 = time.perf_counter()
+    try:
+        spec = aot.build()
+    except RuntimeError as exc:
+        print(f"dampm-kratos: the runout's kernels were not built ahead of time ({exc}); numba's cache serves "
+              "them (each run then spends ~0.4 s more starting)", file=sys.stderr)
+        return 0
+    print(f"dampm-kratos: the runout's kernels built ahead of time in {time.perf_counter() - t1:.1f} s "
+          f"({spec.parent})", file=sys.stderr)
     return 0
 
 

@@ -148,7 +148,8 @@ def lattice_columns(mask, xmin, ymax, s, field, gx0, gy0, gdx, gdy, interpolate,
     else :func:`lattice_columns_numpy` (the same numbers)."""
     if not _compiled(np.size(mask)):
         return lattice_columns_numpy(mask, xmin, ymax, s, field, gx0, gy0, gdx, gdy, interpolate, pos, area, height)
-    from .columns_compiled import _lattice_columns
+    from .aot import module
+    _lattice_columns = module("columns_compiled")._lattice_columns
     _lattice_columns(np.ascontiguousarray(mask), float(xmin), float(ymax), float(s),
                      np.ascontiguousarray(field, dtype=np.float64), float(gx0), float(gy0), float(gdx), float(gdy),
                      bool(interpolate), pos, area, height)
@@ -180,6 +181,7 @@ def column_state(height, area, density, k_earth, g, mass, volume, stress, ids, i
     if not _compiled(len(height)):
         return column_state_numpy(height, area, density, k_earth, g, mass, volume, stress, ids, id0, material,
                                   material_id)
-    from .columns_compiled import _column_state
+    from .aot import module
+    _column_state = module("columns_compiled")._column_state
     _column_state(height, area, float(density), float(k_earth), float(g), mass, volume, stress, ids, int(id0),
                   material, int(material_id))

@@ -46,18 +46,23 @@ def bilinear_reference(field, x, y, *, x0, y0, dx, dy, out=None):
 
 
 def use_compiled() -> bool:
-    """Whether the kernels of Algorithm 1 and the interpolation take their compiled (numba) versions: when
-    this process has loaded numba already (the solver and the converter load it when they are imported).
-    A command that needs no compiled kernel of its own (``dampm particles``) takes the numpy versions:
-    importing and initialising numba (about 0.6 s) costs more than they save at the sizes it meets."""
-    return "numba" in sys.modules
+    """Whether the kernels of Algorithm 1 and the interpolation take their compiled versions: when this
+    process has loaded numba or the ahead-of-time kernels already (the solver and the converter load them
+    when they are imported). A command that needs no compiled kernel of its own (``dampm particles``) takes
+    the numpy versions: importing and initialising numba (about 0.6 s) costs more than they save at the
+    sizes it meets."""
+    if "numba" in sys.modules:
+        return True
+    aot = sys.modules.get(__package__ + ".aot")
+    return aot is not None and aot.active()
 
 
 def bilinear(field, x, y, *, x0, y0, dx, dy, out=None):
     """:func:`bilinear_reference`, compiled when :func:`use_compiled` (same signature and results to round-off)."""
     if not use_compiled():
         return bilinear_reference(field, x, y, x0=x0, y0=y0, dx=dx, dy=dy, out=out)
-    from .interp_compiled import _bilinear_numba
+    from .aot import module
+    _bilinear_numba = module("interp_compiled")._bilinear_numba
     # strided views (pos[:, 0]) are fine: numba compiles a specialisation for them, no copy is made
     x = np.asarray(x, dtype=np.float64)
     y = np.asarray(y, dtype=np.float64)

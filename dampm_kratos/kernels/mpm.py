@@ -569,12 +569,16 @@ def split_apply_reference(idx, n0, pos, footprint, ids, mass, volume, area, flag
 
 
 # --- dispatch: the compiled kernels (numba is a dependency) -----------------------------------------------------
-from . import mpm_compiled as _c  # noqa: E402
+# built ahead of time where a valid build exists (kernels/aot.py: no numba import), else numba's JIT and cache
+from . import aot as _aot  # noqa: E402
+from .layout import TILE_SHIFT  # noqa: E402
+
+_c = _aot.module("mpm_compiled")
 
 
-#: nodes per tile side (:data:`~.mpm_compiled.TILE_SHIFT`): P2G marks the tiles it deposits in, the grid
+#: nodes per tile side (:data:`~.layout.TILE_SHIFT`): P2G marks the tiles it deposits in, the grid
 #: update and the peak fields visit only those
-TILE = 1 << _c.TILE_SHIFT
+TILE = 1 << TILE_SHIFT
 
 
 def new_tiles(ny, nx):

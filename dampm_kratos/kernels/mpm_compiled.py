@@ -20,12 +20,9 @@ import numpy as np
 
 from .basal import COULOMB, FRICTIONLESS, H_DRY, VOELLMY, resist
 from .jit import numba
+from .layout import TILE_SHIFT
 
 FASTMATH = {"nsz", "arcp", "contract", "afn", "reassoc"}
-#: the box's nodes are grouped in tiles of 2**TILE_SHIFT x 2**TILE_SHIFT: P2G marks the tiles it deposits in
-#: (``tiles[tj, ti] = 1``), the grid update and the peak fields visit only those (a spread flow's box is
-#: mostly empty: on avaAlr at 10^4 columns late in the run 3 000 columns in a box of 10^5 nodes)
-TILE_SHIFT = 3
 _resist = numba.njit(cache=True, inline="always")(resist)
 _jit = numba.njit(cache=True, nogil=True, fastmath=FASTMATH)
 _inline = numba.njit(cache=True, inline="always", fastmath=FASTMATH)
