@@ -16,8 +16,11 @@ of this shared machine; medians reported:
    whole process with a warm cache; in process, the time per step at 10³, 3·10³ and 10⁴ particles (one
    solver per size in one process, their steps in rotated rounds: each size sees the same load), whose
    intercept is the step's fixed cost;
+   The small run is timed on the ahead-of-time kernels (``dampm_kratos.kernels.aot``, built by the
+   warm-up) and, interleaved, on numba's JIT kernels (``DAMPM_AOT=0``);
 5. the first run's compile time: the same small ``dampm run`` with an empty numba cache
-   (``NUMBA_CACHE_DIR`` a fresh folder) against a warm one, and ``python -m dampm_kratos.warmup``.
+   (``NUMBA_CACHE_DIR`` a fresh folder) against a warm one, with the ahead-of-time build and without it
+   (``DAMPM_AOT=0``), and ``python -m dampm_kratos.warmup`` from an empty cache.
 
 Items 3 and 4 need ``../shared/data/avaAlr``. Usage::
 
@@ -183,8 +186,13 @@ def bench_small(reps, tmp):
     run = DAMPM + ["run", "cases/alr_runout/case.toml", "--out", str(tmp / "alr"), "--overwrite", "-q",
                    "--set", "particles.n=10000", "--set", "time.end=20", "--set", "outputs.snapshot_interval=0",
                    "--set", "checkpoint.interval=0"]
-    wall(run)                               # warm the cache and the page cache
-    walls = [wall(run)[0] for _ in range(reps)]
+    jit_env = dict(ENV, DAMPM_AOT="0")      # the same run on numba's JIT kernels (from its cache)
+    wall(run)                               # warm the caches and the page cache
+    wall(run, env=jit_env)
+    walls, jit_walls = [], []
+    for _ in range(reps):                   # interleaved pairs: the ahead-of-time kernels against the JIT's
+        walls.append(wall(run)[0])
+        jit_walls.append(wall(run, env=jit_env)[0])
     steps = json.loads(wall([PY, "-c", STEPS, "1000", "3000", "10000"])[1])
     xs = [v["particles"] for v in steps.values()]
     ys = [v["step"] for v in steps.values()]
@@ -192,21 +200,34 @@ def bench_small(reps, tmp):
     mx, my = sum(xs) / len(xs), sum(ys) / len(ys)
     slope = sum((x - mx) * (y - my) for x, y in zip(xs, ys)) / sum((x - mx) ** 2 for x in xs)
     fixed = my - slope * mx
-    return {"small_run_wall": med(walls), "small_run_walls": walls, "steps": steps, "fixed_cost": fixed,
-            "cost_per_particle": slope}
+    sys.path.insert(0, str(ROOT))
+    from dampm_kratos.kernels import aot
+    return {"small_run_wall": med(walls), "small_run_walls": walls, "jit_run_wall": med(jit_walls),
+            "jit_run_walls": jit_walls, "aot_over_jit": med([a / b for a, b in zip(walls, jit_walls)]),
+            "aot_built": aot._find() is not None, "steps": steps, "fixed_cost": fixed, "cost_per_particle": slope}
 
 
 def bench_compile(tmp):
     small = DAMPM + ["run", "cases/sliding_wall/case.toml", "--out", str(tmp / "sw"), "--overwrite", "-q",
                      "--set", "particles.n=600", "--set", "time.end=0.2", "--set", "outputs.png=false"]
-    cold_env = dict(ENV, NUMBA_CACHE_DIR=str(tmp / "nbcache"))
+    # without an ahead-of-time build (DAMPM_AOT=0): the first run compiles what it uses with numba
+    cold_env = dict(ENV, NUMBA_CACHE_DIR=str(tmp / "nbcache"), DAMPM_AOT="0")
     cold = wall(small, env=cold_env)[0]
     warm = wall(small, env=cold_env)[0]
     shutil.rmtree(tmp / "nbcache")
+    # with the build the warm-up made at install: an empty numba cache, and the run compiles nothing
+    aot_env = dict(ENV, NUMBA_CACHE_DIR=str(tmp / "nbcache2"))
+    aot_cold = wall(small, env=aot_env)[0]
+    aot_warm = wall(small, env=aot_env)[0]
+    shutil.rmtree(tmp / "nbcache2", ignore_errors=True)
+    # the warm-up itself, from an empty cache, building into a folder of its own
     t0 = time.perf_counter()
-    subprocess.run([PY, "-m", "dampm_kratos.warmup"], env=cold_env, cwd=ROOT, capture_output=True, check=True)
+    subprocess.run([PY, "-m", "dampm_kratos.warmup"], env=dict(ENV, NUMBA_CACHE_DIR=str(tmp / "nbcache"),
+                                                              DAMPM_AOT_DIR=str(tmp / "aot")),
+                   cwd=ROOT, capture_output=True, check=True)
     warmup = time.perf_counter() - t0
-    return {"first_run_cold": cold, "first_run_warm": warm, "compile": cold - warm, "warmup_all_kernels": warmup}
+    return {"first_run_cold": cold, "first_run_warm": warm, "compile": cold - warm, "warmup_all_kernels": warmup,
+            "aot_first_run": aot_cold, "aot_second_run": aot_warm, "aot_compile": aot_cold - aot_warm}
 
 
 def section(r) -> str:
@@ -237,17 +258,26 @@ def section(r) -> str:
     q = r.get("small")
     if q:
         rate = q["steps"].get("10000", {}).get("rate")
-        lines.append(f"| avaAlr, 10⁴ particles, t = 20 s, whole process, warm cache | **{q['small_run_wall']:.2f} s** "
-                     f"| < 1.5 s |")
+        built = "ahead-of-time kernels" if q.get("aot_built") else "no ahead-of-time build: numba's cache"
+        lines.append(f"| avaAlr, 10⁴ particles, t = 20 s, whole process, warm cache ({built}) | "
+                     f"**{q['small_run_wall']:.2f} s** | < 1.5 s |")
+        if "jit_run_wall" in q:
+            lines.append(f"| the same on numba's JIT kernels (`DAMPM_AOT=0`), interleaved | {q['jit_run_wall']:.2f} s; "
+                         f"ratio {q['aot_over_jit']:.2f} | — |")
         lines.append(f"| fixed cost of a step (intercept of step time vs particles at 10³–10⁴) | "
                      f"**{q['fixed_cost'] * 1e3:.3f} ms** | ≤ 0.2 ms |")
         if rate:
             lines.append(f"| particle-steps/s at 10⁴ particles | **{rate:.3g}** | ≥ 1.5·10⁷ |")
     c = r.get("compile")
     if c:
-        lines.append(f"| first run with an empty numba cache − the same run warm (compile time) | "
+        if "aot_compile" in c:
+            lines.append(f"| first run after install (ahead-of-time build, empty numba cache) − a second run | "
+                         f"**{c['aot_compile']:.1f} s** ({c['aot_first_run']:.1f} s vs {c['aot_second_run']:.1f} s) "
+                         f"| < 10 s |")
+        lines.append(f"| first run without the build (`DAMPM_AOT=0`, empty numba cache) − the same run warm | "
                      f"**{c['compile']:.1f} s** ({c['first_run_cold']:.1f} s vs {c['first_run_warm']:.1f} s) | < 10 s |")
-        lines.append(f"| `python -m dampm_kratos.warmup` (every kernel, run by bootstrap.sh) | {c['warmup_all_kernels']:.1f} s | — |")
+        lines.append(f"| `python -m dampm_kratos.warmup` (every kernel into numba's cache, then the ahead-of-time "
+                     f"build; run by bootstrap.sh) | {c['warmup_all_kernels']:.1f} s | — |")
     lines += ["", "- raw data: `benchmarks/results/process.json`."]
     return "\n".join(lines) + "\n"
 

@@ -6,6 +6,11 @@ stores the machine code beside the source (or in ``NUMBA_CACHE_DIR``); every lat
 not pay the compilation. It runs the chain of a tiny generated case — particles, a few steps of the
 runout with each shape-function order and each thickness mode, the conversion — in a temporary folder,
 which calls each kernel with the argument types the commands use. Prints the wall time it took.
+
+Then it builds the runout's kernels ahead of time (:func:`build_ahead_of_time`, :mod:`.kernels.aot`): one
+extension module with every signature the chain called them with, so that ``dampm run`` starts without
+importing numba (~0.4 s less per process). ``--no-aot`` skips that build; where it cannot be made (no C
+compiler) the warm-up says so and the numba cache serves.
 """
 from __future__ import annotations
 
@@ -73,6 +78,132 @@ def _kernels_the_tiny_case_skips():
                   np.empty(n, np.int64), 0, np.empty(n, np.int32), 0)
 
 
+def _spec_of(t):
+    """The plain-Python description of a numba argument type that :mod:`.kernels.aot`'s guards check, or
+    None for a type they cannot check (the signature is then not exported)."""
+    from numba.core import types
+    if isinstance(t, types.Array):
+        if not t.aligned:
+            return None
+        return ["a", str(t.dtype), t.ndim, t.layout if t.layout == "C" else "A", bool(t.mutable)]
+    if isinstance(t, types.Boolean):
+        return "b"
+    if isinstance(t, types.Integer) and t.signed and t.bitwidth == 64:
+        return "i"
+    if isinstance(t, types.Float) and t.bitwidth == 64:
+        return "f"
+    return None
+
+
+def _writable_folder():
+    import os
+    from .kernels import aot
+    for cand in aot.folders():
+        try:
+            cand.mkdir(parents=True, exist_ok=True)
+        except OSError:
+            continue
+        if os.access(cand, os.W_OK):
+            return cand
+    raise RuntimeError("no writable folder for the ahead-of-time kernels: " + ", ".join(map(str, aot.folders())))
+
+
+def build_ahead_of_time(folder: Path | None = None, *, verbose: bool = False) -> Path:
+    """Compile every kernel of :data:`.kernels.aot.KERNELS`, with each signature it has been called with in
+    this process (run the warm-up chain first), into one extension module in ``folder`` (the first writable
+    of :func:`.kernels.aot.folders`), with the spec file :mod:`.kernels.aot` reads. Each kernel is compiled
+    with its own ``numba.njit`` options (fastmath, error model) and for this machine's CPU and features, as
+    numba's JIT compiles it. Returns the spec file's path. Raises RuntimeError where the build cannot be
+    made (no C compiler, no Python headers)."""
+    import importlib
+    import json
+    import os
+
+    import llvmlite.binding as ll
+    from numba.core import codegen, compiler as nb_compiler
+    from numba.pycc import CC
+    from numba.pycc import compiler as pycc_compiler
+
+    from .io.atomic import write_text
+    from .kernels import aot
+    folder = Path(folder) if folder is not None else _writable_folder()
+    folder.mkdir(parents=True, exist_ok=True)
+    tag = aot.stamp()
+    ext_name = f"{aot.EXTENSION}_{tag[:12]}"
+    cc = CC(ext_name)
+    cc.verbose = verbose
+    cc.target_cpu = "host"
+    table = {}
+    by_func = {}
+    for modname, names in aot.KERNELS.items():
+        mod = importlib.import_module(f"{aot.__package__}.{modname}")
+        table[modname] = {}
+        for name in names:
+            disp = getattr(mod, name)
+            sigs = []
+            for sig in disp.signatures:
+                spec = [_spec_of(t) for t in sig]
+                if any(s is None for s in spec):
+                    continue
+                res = disp.overloads[sig].signature.return_type
+                cc.export(f"{name}__{len(sigs)}", res(*sig))(disp.py_func)
+                sigs.append(spec)
+            if sigs:
+                table[modname][name] = {"n_args": len(sigs[0]), "signatures": sigs}
+                by_func[disp.py_func] = disp
+    if not by_func:
+        raise RuntimeError("no kernel has been called in this process: run the warm-up chain before building")
+
+    # each entry compiled with its own njit options (fastmath, error model), as the JIT compiles it
+    orig_compile_extra = pycc_compiler.compile_extra
+
+    def compile_extra(typingctx, targetctx, func, args, return_type, flags, locals, library=None, **kw):
+        disp = by_func.get(func)
+        if disp is not None:
+            own = nb_compiler.Flags()
+            disp._compiler.targetdescr.options.parse_as_flags(own, disp.targetoptions)
+            for attr in ("no_compile", "no_cpython_wrapper", "no_cfunc_wrapper", "nrt"):
+                setattr(own, attr, getattr(flags, attr))
+            flags = own
+        return orig_compile_extra(typingctx, targetctx, func, args, return_type, flags, locals, library=library, **kw)
+
+    # the host's CPU features, as the JIT targets them (pycc's default takes the CPU model's defaults)
+    orig_features = codegen.AOTCPUCodegen._customize_tm_features
+    host_features = ll.get_host_cpu_features().flatten()
+    pycc_compiler.compile_extra = compile_extra
+    codegen.AOTCPUCodegen._customize_tm_features = lambda self: host_features
+    try:
+        with tempfile.TemporaryDirectory(dir=folder) as tmp:
+            cc.output_dir = tmp
+            try:
+                cc.compile()
+            except Exception as exc:           # the C compiler's or the linker's errors, whatever their type
+                raise RuntimeError(f"the ahead-of-time build failed: {exc}") from exc
+            built = [p for p in Path(tmp).iterdir() if p.name.startswith(ext_name) and p.suffix in (".so", ".pyd")]
+            if not built:
+                raise RuntimeError("the ahead-of-time build wrote no extension module")
+            target = folder / built[0].name
+            os.replace(built[0], target)          # atomic: a running process keeps its mapped copy
+    finally:
+        pycc_compiler.compile_extra = orig_compile_extra
+        codegen.AOTCPUCodegen._customize_tm_features = orig_features
+    spec_path = folder / aot.SPEC
+    old = None
+    if spec_path.exists():
+        try:
+            old = json.loads(spec_path.read_text()).get("extension")
+        except (OSError, ValueError):
+            old = None
+    write_text(spec_path, json.dumps({"stamp": tag, "module": ext_name, "extension": target.name,
+                                      "kernels": table}, indent=1))
+    if old and old != target.name:
+        try:
+            (folder / old).unlink()
+        except OSError:
+            pass
+    return spec_path
+
+
 def main(argv=None) -> int:
     import os
     os.environ["DAMPM_AOT"] = "0"         # the chain below runs numba's JIT: it records the signatures to build
@@ -92,10 +223,9 @@ def main(argv=None) -> int:
     print(f"dampm-kratos: numba kernels compiled and cached in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
     if "--no-aot" in (argv or []):
         return 0
-    from .kernels import aot
     t1 = time.perf_counter()
     try:
-        spec = aot.build()
+        spec = build_ahead_of_time()
     except RuntimeError as exc:
         print(f"dampm-kratos: the runout's kernels were not built ahead of time ({exc}); numba's cache serves "
               "them (each run then spends ~0.4 s more starting)", file=sys.stderr)

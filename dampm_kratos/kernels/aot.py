@@ -18,10 +18,11 @@ types of one exported signature (dtype, dimensions, C order, writeable; Python s
 and otherwise falls back to the numba dispatcher (importing numba then). A missing, stale or foreign
 build, or ``DAMPM_AOT=0``, gives the numba module itself, as before. Nothing else changes.
 
-Built by ``python -m dampm_kratos.warmup`` (``scripts/bootstrap.sh`` runs it after installing), into
-``dampm_kratos/kernels/_aot/`` where the package folder is writable, else ``~/.cache/dampm-kratos/aot``
-(or ``$DAMPM_AOT_DIR``); it needs a C compiler and Python's headers, and where they are missing the
-warm-up says so and the numba cache serves (the build is an optimisation, never a requirement).
+Built by ``python -m dampm_kratos.warmup`` (:func:`dampm_kratos.warmup.build_ahead_of_time`;
+``scripts/bootstrap.sh`` runs it after installing), into ``dampm_kratos/kernels/_aot/`` where the package
+folder is writable, else ``~/.cache/dampm-kratos/aot`` (or ``$DAMPM_AOT_DIR``); it needs a C compiler and
+Python's headers, and where they are missing the warm-up says so and the numba cache serves (the build is
+an optimisation, never a requirement). This module only finds, checks and loads a build.
 """
 from __future__ import annotations
 
@@ -202,119 +203,3 @@ def module(modname: str):
 def active() -> bool:
     """Whether this process runs ahead-of-time kernels (some module was taken from a valid build)."""
     return any(isinstance(v, _Namespace) for v in _loaded.values())
-
-
-# --- building ----------------------------------------------------------------------------------------------
-def _spec_of(t):
-    from numba.core import types
-    if isinstance(t, types.Array):
-        return ["a", str(t.dtype), t.ndim, t.layout if t.layout == "C" else "A", bool(t.mutable)]
-    if isinstance(t, types.Boolean):
-        return "b"
-    if isinstance(t, types.Integer) and t.signed and t.bitwidth == 64:
-        return "i"
-    if isinstance(t, types.Float) and t.bitwidth == 64:
-        return "f"
-    return None
-
-
-def build(folder: Path | None = None, *, verbose: bool = False) -> Path:
-    """Compile every kernel of :data:`KERNELS` with each signature it has been called with in this process
-    (run the warm-up chain first) into ``folder`` (the first writable of :func:`folders`). Returns the spec
-    file's path. Raises RuntimeError where the build cannot be made (no C compiler, no headers)."""
-    import tempfile
-
-    import llvmlite.binding as ll
-    from numba.core import codegen, compiler as nb_compiler
-    from numba.pycc import CC
-    from numba.pycc import compiler as pycc_compiler
-
-    from ..io.atomic import write_text
-    if folder is None:
-        for cand in folders():
-            try:
-                cand.mkdir(parents=True, exist_ok=True)
-                probe = cand / ".write-probe"
-                probe.write_text("")
-                probe.unlink()
-                folder = cand
-                break
-            except OSError:
-                continue
-        if folder is None:
-            raise RuntimeError("no writable folder for the ahead-of-time kernels: " + ", ".join(map(str, folders())))
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    tag = stamp()
-    ext_name = f"{EXTENSION}_{tag[:12]}"
-    cc = CC(ext_name)
-    cc.verbose = verbose
-    cc.target_cpu = "host"
-    table = {}
-    by_func = {}
-    for modname, names in KERNELS.items():
-        mod = importlib.import_module(f"{__package__}.{modname}")
-        table[modname] = {}
-        for name in names:
-            disp = getattr(mod, name)
-            sigs = []
-            for sig in disp.signatures:
-                spec = [_spec_of(t) for t in sig]
-                if any(s is None for s in spec):
-                    continue
-                res = disp.overloads[sig].signature.return_type
-                cc.export(f"{name}__{len(sigs)}", res(*sig))(disp.py_func)
-                sigs.append(spec)
-            if sigs:
-                table[modname][name] = {"n_args": len(sigs[0]), "signatures": sigs}
-                by_func[disp.py_func] = disp
-    if not by_func:
-        raise RuntimeError("no kernel has been called in this process: run the warm-up chain before building")
-
-    # each entry compiled with its own njit options (fastmath, error model), as the JIT compiles it
-    orig_compile_extra = pycc_compiler.compile_extra
-
-    def compile_extra(typingctx, targetctx, func, args, return_type, flags, locals, library=None, **kw):
-        disp = by_func.get(func)
-        if disp is not None:
-            own = nb_compiler.Flags()
-            disp._compiler.targetdescr.options.parse_as_flags(own, disp.targetoptions)
-            for attr in ("no_compile", "no_cpython_wrapper", "no_cfunc_wrapper", "nrt"):
-                setattr(own, attr, getattr(flags, attr))
-            flags = own
-        return orig_compile_extra(typingctx, targetctx, func, args, return_type, flags, locals, library=library, **kw)
-
-    # the host's CPU features, as the JIT targets them (pycc's default leaves the model's defaults)
-    orig_features = codegen.AOTCPUCodegen._customize_tm_features
-    host_features = ll.get_host_cpu_features().flatten()
-    pycc_compiler.compile_extra = compile_extra
-    codegen.AOTCPUCodegen._customize_tm_features = lambda self: host_features
-    try:
-        with tempfile.TemporaryDirectory(dir=folder) as tmp:
-            cc.output_dir = tmp
-            try:
-                cc.compile()
-            except Exception as exc:           # distutils / compiler errors
-                raise RuntimeError(f"the ahead-of-time build failed: {exc}") from exc
-            built = [p for p in Path(tmp).iterdir() if p.name.startswith(ext_name) and p.suffix in (".so", ".pyd")]
-            if not built:
-                raise RuntimeError("the ahead-of-time build wrote no extension module")
-            target = folder / built[0].name
-            os.replace(built[0], target)          # atomic: a running process keeps its mapped copy
-    finally:
-        pycc_compiler.compile_extra = orig_compile_extra
-        codegen.AOTCPUCodegen._customize_tm_features = orig_features
-    spec_path = folder / SPEC
-    old = None
-    if spec_path.exists():
-        try:
-            old = json.loads(spec_path.read_text()).get("extension")
-        except (OSError, ValueError):
-            old = None
-    write_text(spec_path, json.dumps({"stamp": tag, "module": ext_name, "extension": target.name, "kernels": table}, indent=1))
-    if old and old != target.name:
-        try:
-            (folder / old).unlink()
-        except OSError:
-            pass
-    return spec_path
