@@ -226,7 +226,8 @@ def main(argv=None) -> int:
     t1 = time.perf_counter()
     try:
         spec = build_ahead_of_time()
-    except RuntimeError as exc:
+    except Exception as exc:             # optional: whatever stops the build (no compiler, no numba.pycc), say it
+        exc = f"{type(exc).__name__}: {exc}"
         print(f"dampm-kratos: the runout's kernels were not built ahead of time ({exc}); numba's cache serves "
               "them (each run then spends ~0.4 s more starting)", file=sys.stderr)
         return 0
