@@ -272,7 +272,8 @@ def section(r) -> str:
     if c:
         if "aot_compile" in c:
             lines.append(f"| first run after install (ahead-of-time build, empty numba cache) − a second run | "
-                         f"**{c['aot_compile']:.1f} s** ({c['aot_first_run']:.1f} s vs {c['aot_second_run']:.1f} s) "
+                         f"**{abs(c['aot_compile']) if abs(c['aot_compile']) < 0.05 else c['aot_compile']:.1f} s** "
+                         f"({c['aot_first_run']:.1f} s vs {c['aot_second_run']:.1f} s) "
                          f"| < 10 s |")
         lines.append(f"| first run without the build (`DAMPM_AOT=0`, empty numba cache) − the same run warm | "
                      f"**{c['compile']:.1f} s** ({c['first_run_cold']:.1f} s vs {c['first_run_warm']:.1f} s) | < 10 s |")

@@ -51,6 +51,7 @@ EXTENSION = "_dampm_aot"
 SPEC = "_dampm_aot.json"
 _HERE = Path(__file__).resolve().parent
 _loaded: dict = {}
+_found: dict = {}
 
 
 def enabled() -> bool:
@@ -184,7 +185,9 @@ def module(modname: str):
     """The namespace of the kernels module ``modname`` (a key of :data:`KERNELS`): the ahead-of-time build's
     guarded entry points where a valid build exists, else the numba module itself."""
     if modname not in _loaded:
-        found = _find()
+        if "build" not in _found:           # looked for once per process
+            _found["build"] = _find()
+        found = _found["build"]
         ns = None
         if found is not None and modname in found[1].get("kernels", {}):
             key = str(found[0])
