@@ -15,35 +15,16 @@ import json
 import shutil
 import subprocess
 import sys
-import textwrap
 
 import numpy as np
 import pytest
 
-from dampm_kratos.dampm.rheology import Physics
-from dampm_kratos.dampm.solver import Solver
-from dampm_kratos.io.terrain import Terrain
-from dampm_kratos.kernels import aot, interp, mpm
-from dampm_kratos.particles.particleset import ParticleSet
+from dampm_kratos.kernels import aot, mpm
+from piles import spreading_pile
 
 BUILT = aot._find() is not None
 needs_build = pytest.mark.skipif(not BUILT, reason="no ahead-of-time build of the kernels for this checkout "
                                  "(python -m dampm_kratos.warmup makes it; it needs a C compiler)")
-
-
-def _pile(order, thickness):
-    ter = Terrain.from_function(lambda x, y: -0.5 * x + 3.0 * np.exp(-((x - 60) ** 2 + (y - 40) ** 2) / 200.0),
-                                nx=120, ny=80, dx=1.0)
-    X, Y = np.meshgrid(np.arange(14.0, 26.0, 0.5), np.arange(34.0, 46.0, 0.5))
-    pos = np.column_stack([X.ravel(), Y.ravel()])
-    r2 = (pos[:, 0] - 20.0) ** 2 + (pos[:, 1] - 40.0) ** 2
-    h = np.maximum(2.0 * (1.0 - r2 / 36.0), 0.05)
-    h *= 1.0 + 0.01 * interp.bilinear(ter.z, pos[:, 0], pos[:, 1], x0=ter.x0, y0=ter.y0, dx=ter.dx, dy=ter.dy)
-    area = np.full(len(pos), 0.25)
-    parts = ParticleSet("columns", {"position": pos, "area": area, "thickness": h, "volume": h * area,
-                                    "mass": 1000.0 * h * area, "id": np.arange(len(pos))})
-    return Solver(ter, parts, Physics(order=order, model=mpm.VOELLMY, mu=0.2, xi=500.0, k_earth=1.0,
-                                      curvature_friction=True, thickness=thickness, split_length=1.0))
 
 
 def _jit_everywhere(monkeypatch):
@@ -54,7 +35,7 @@ def _jit_everywhere(monkeypatch):
 
 
 def _run(order, thickness, steps=150):
-    s = _pile(order, thickness)
+    s = spreading_pile(order, thickness, perturb=True)
     rows = [s.advance() for _ in range(steps)]
     return s, rows
 
@@ -136,25 +117,10 @@ def test_a_build_of_other_sources_or_switched_off_is_not_used(tmp_path, monkeypa
 
 @needs_build
 def test_dampm_run_imports_no_numba(tmp_path):
-    from dampm_kratos.warmup import RELEASE
+    """The warm-up's own tiny case (its release in its own file), run by the command line."""
+    from dampm_kratos.warmup import CASE, RELEASE
     (tmp_path / "release.geojson").write_text(RELEASE)
-    (tmp_path / "case.toml").write_text(textwrap.dedent("""
-        [terrain]
-        expression = "0.3 * x + 0.05 * y"
-        extent = [0, 0, 40, 30]
-        cell = 1.0
-        crs = "EPSG:32632"
-        [release]
-        path = "release.geojson"
-        thickness = 1.0
-        [particles]
-        n = 400
-        [time]
-        end = "1 s"
-        [outputs]
-        png = false
-        snapshot_interval = "0.5 s"
-        """))
+    (tmp_path / "case.toml").write_text(CASE)
     code = ("import sys\nfrom dampm_kratos import cli\n"
             f"code = cli.main(['run', {str(tmp_path / 'case.toml')!r}, '--out', {str(tmp_path / 'out')!r}, '-q'])\n"
             "print('numba' in sys.modules, code)\n")

@@ -16,25 +16,8 @@ import numpy as np
 import pytest
 
 from dampm_kratos.dampm import solver as solver_module
-from dampm_kratos.dampm.rheology import Physics
-from dampm_kratos.dampm.solver import Solver
-from dampm_kratos.io.terrain import Terrain
 from dampm_kratos.kernels import mpm
-from dampm_kratos.particles.particleset import ParticleSet
-
-
-def _pile(order):
-    ter = Terrain.from_function(lambda x, y: -0.5 * x + 3.0 * np.exp(-((x - 60) ** 2 + (y - 40) ** 2) / 200.0),
-                                nx=120, ny=80, dx=1.0)
-    X, Y = np.meshgrid(np.arange(14.0, 26.0, 0.5), np.arange(34.0, 46.0, 0.5))
-    pos = np.column_stack([X.ravel(), Y.ravel()])
-    r2 = (pos[:, 0] - 20.0) ** 2 + (pos[:, 1] - 40.0) ** 2
-    h = np.maximum(2.0 * (1.0 - r2 / 36.0), 0.05)
-    area = np.full(len(pos), 0.25)
-    parts = ParticleSet("columns", {"position": pos, "area": area, "thickness": h, "volume": h * area,
-                                    "mass": 1000.0 * h * area, "id": np.arange(len(pos))})
-    return Solver(ter, parts, Physics(order=order, model=mpm.VOELLMY, mu=0.2, xi=500.0, k_earth=1.0,
-                                      curvature_friction=True, thickness=mpm.THICKNESS_GRID, split_length=1.0))
+from piles import spreading_pile
 
 
 def _run(order, fill, monkeypatch, steps=150):
@@ -48,7 +31,7 @@ def _run(order, fill, monkeypatch, steps=150):
         return real(*a, tiles=tiles, **k)
 
     monkeypatch.setattr(mpm, "grid_update", spy)
-    s = _pile(order)
+    s = spreading_pile(order)
     rows = [s.advance() for _ in range(steps)]
     monkeypatch.undo()
     return s, rows, marked
