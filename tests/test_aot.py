@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import importlib
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -127,3 +128,18 @@ def test_dampm_run_imports_no_numba(tmp_path):
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-3000:]
     assert r.stdout.split()[-2:] == ["False", "0"], r.stdout + r.stderr[-2000:]
+    manifest = json.loads((tmp_path / "out" / "run_manifest.json").read_text())
+    assert manifest["segments"][-1]["kernels"] == "ahead-of-time"
+
+
+def test_a_run_records_which_kernels_ran_it(tmp_path):
+    """The run manifest's segment names the kernels: numba's where the build is switched off."""
+    from dampm_kratos.warmup import CASE, RELEASE
+    (tmp_path / "release.geojson").write_text(RELEASE)
+    (tmp_path / "case.toml").write_text(CASE)
+    r = subprocess.run([sys.executable, "-m", "dampm_kratos.cli", "run", str(tmp_path / "case.toml"), "--out",
+                        str(tmp_path / "out"), "-q"], capture_output=True, text=True,
+                       env={**os.environ, "DAMPM_AOT": "0"})
+    assert r.returncode == 0, r.stderr[-3000:]
+    manifest = json.loads((tmp_path / "out" / "run_manifest.json").read_text())
+    assert manifest["segments"][-1]["kernels"] == "numba"

@@ -320,9 +320,12 @@ class RunFolder:
 
     # --- while the run writes --------------------------------------------------------------------------
     def _segment(self, ranks, argv, *, restart_from):
+        from ..kernels.aot import active
         self.manifest["segments"].append({"started": _now(), "ranks": int(ranks), "restart_from": restart_from,
                                           "argv": list(argv) if argv else None, "status": "running",
-                                          "package_version": __version__})
+                                          "package_version": __version__,
+                                          # which compiled kernels ran the segment (the results are the same)
+                                          "kernels": "ahead-of-time" if active() else "numba"})
 
     def write(self):
         write_text(self.path / RUN_MANIFEST, json.dumps(self.manifest, indent=1, default=str) + "\n")
