@@ -104,14 +104,20 @@ def test_a_build_of_other_sources_or_switched_off_is_not_used(tmp_path, monkeypa
     assert aot._find()[0] == good / ext.name
     monkeypatch.setenv("DAMPM_AOT", "0")
     assert aot._find() is None
-    # a source of the kernels edited: another stamp
+    # a source of the kernels or of the builder edited: another stamp
     monkeypatch.delenv("DAMPM_AOT")
     real = aot._HERE
     fake = tmp_path / "src"
     shutil.copytree(real, fake, ignore=shutil.ignore_patterns("_aot", "__pycache__"))
-    with open(fake / "basal.py", "a") as f:
-        f.write("\n# edited\n")
+    shutil.copy(real.parent / "warmup.py", tmp_path / "warmup.py")      # ../warmup.py of the copy
     monkeypatch.setattr(aot, "_HERE", fake)
+    assert aot.stamp() == spec["stamp"]                                  # the copy is the same sources
+    with open(tmp_path / "warmup.py", "a") as f:                       # the builder edited
+        f.write("\n# edited\n")
+    assert aot.stamp() != spec["stamp"]
+    shutil.copy(real.parent / "warmup.py", tmp_path / "warmup.py")
+    with open(fake / "basal.py", "a") as f:                              # a kernel's source edited
+        f.write("\n# edited\n")
     assert aot.stamp() != spec["stamp"]
     assert aot._find() is None
 

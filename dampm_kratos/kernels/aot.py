@@ -44,9 +44,10 @@ KERNELS = {
     "interp_compiled": ("_bilinear_numba",),
     "columns_compiled": ("_lattice_columns", "_column_state"),
 }
-#: the sources whose text the machine code depends on (the kernels, what they inline, this file)
+#: the sources whose text the machine code depends on (the kernels, what they inline, this file, and the
+#: builder in ../warmup.py, which sets the flags and the CPU features), relative to this folder
 SOURCES = ("mpm_compiled.py", "basal.py", "layout.py", "jit.py", "interp_compiled.py", "columns_compiled.py",
-           "aot.py")
+           "aot.py", "../warmup.py")
 EXTENSION = "_dampm_aot"
 SPEC = "_dampm_aot.json"
 _HERE = Path(__file__).resolve().parent
@@ -81,8 +82,8 @@ def _cpu() -> str:
 
 
 def stamp() -> str:
-    """A hash of everything the built machine code depends on: the kernels' sources, the versions of numba,
-    llvmlite, numpy and Python, and the CPU. A build whose stamp differs is not used."""
+    """A hash of everything the built machine code depends on: the kernels' sources and the builder's, the
+    versions of numba, llvmlite, numpy and Python, and the CPU. A build whose stamp differs is not used."""
     h = hashlib.sha256()
     for name in SOURCES:
         h.update((_HERE / name).read_bytes())
