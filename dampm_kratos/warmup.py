@@ -78,23 +78,6 @@ def _kernels_the_tiny_case_skips():
                   np.empty(n, np.int64), 0, np.empty(n, np.int32), 0)
 
 
-def _spec_of(t):
-    """The plain-Python description of a numba argument type that :mod:`.kernels.aot`'s guards check, or
-    None for a type they cannot check (the signature is then not exported)."""
-    from numba.core import types
-    if isinstance(t, types.Array):
-        if not t.aligned:
-            return None
-        return ["a", str(t.dtype), t.ndim, t.layout if t.layout == "C" else "A", bool(t.mutable)]
-    if isinstance(t, types.Boolean):
-        return "b"
-    if isinstance(t, types.Integer) and t.signed and t.bitwidth == 64:
-        return "i"
-    if isinstance(t, types.Float) and t.bitwidth == 64:
-        return "f"
-    return None
-
-
 def _writable_folder():
     import os
     from .kernels import aot
@@ -142,7 +125,7 @@ def build_ahead_of_time(folder: Path | None = None, *, verbose: bool = False) ->
             disp = getattr(mod, name)
             sigs = []
             for sig in disp.signatures:
-                spec = [_spec_of(t) for t in sig]
+                spec = [aot.argument_spec(t) for t in sig]
                 if any(s is None for s in spec):
                     continue
                 res = disp.overloads[sig].signature.return_type

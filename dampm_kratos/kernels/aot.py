@@ -51,8 +51,8 @@ SOURCES = ("mpm_compiled.py", "basal.py", "layout.py", "jit.py", "interp_compile
 EXTENSION = "_dampm_aot"
 SPEC = "_dampm_aot.json"
 _HERE = Path(__file__).resolve().parent
-_loaded: dict = {}
-_found: dict = {}
+_loaded: dict = {}      # the namespace of each kernels module, by module name
+_build: dict = {}       # this process's build, looked for once: {"spec": dict, "ext": module} or {}
 
 
 def enabled() -> bool:
@@ -133,6 +133,25 @@ def _load_extension(path: Path, name: str):
 _TYPES = {"f": "(float, np.float64)", "i": "(int, np.int64)", "b": "(bool, np.bool_)"}
 
 
+def argument_spec(t):
+    """The plain description of a numba argument type that the guards check (the build's spec file holds
+    one per argument of each exported signature): ``["a", dtype, ndim, "C" | "A", mutable]`` for an aligned
+    array, ``"f"`` / ``"i"`` / ``"b"`` for a float64 / int64 / boolean scalar, None for a type the guards
+    cannot check (the signature is then not exported). Needs numba (the builder calls it)."""
+    from numba.core import types
+    if isinstance(t, types.Array):
+        if not t.aligned:
+            return None
+        return ["a", str(t.dtype), t.ndim, t.layout if t.layout == "C" else "A", bool(t.mutable)]
+    if isinstance(t, types.Boolean):
+        return "b"
+    if isinstance(t, types.Integer) and t.signed and t.bitwidth == 64:
+        return "i"
+    if isinstance(t, types.Float) and t.bitwidth == 64:
+        return "f"
+    return None
+
+
 def _guard_source(name, n_args, sigs):
     """Python source of the guarded entry point ``name``: the first signature whose argument types match is
     called, else the numba dispatcher."""
@@ -164,7 +183,6 @@ class _Namespace:
 
     def __init__(self, modname, ext, table):
         self._modname = modname
-        self.ahead_of_time = True
         for name, entry in table.items():
             env = {"np": np, "nd": np.ndarray, "jit": (lambda n=name: getattr(self._jit(), n))}
             for s, sig in enumerate(entry["signatures"]):
@@ -182,25 +200,29 @@ class _Namespace:
         return getattr(self._jit(), name)
 
 
+def _extension():
+    """This process's valid build, loaded: ``(spec, extension module)``, or ``(None, None)``."""
+    if not _build:
+        found = _find()
+        if found is not None:
+            try:
+                _build.update(spec=found[1], ext=_load_extension(found[0], found[1]["module"]))
+            except ImportError:
+                pass
+        _build.setdefault("spec", None)
+        _build.setdefault("ext", None)
+    return _build["spec"], _build["ext"]
+
+
 def module(modname: str):
     """The namespace of the kernels module ``modname`` (a key of :data:`KERNELS`): the ahead-of-time build's
     guarded entry points where a valid build exists, else the numba module itself."""
     if modname not in _loaded:
-        if "build" not in _found:           # looked for once per process
-            _found["build"] = _find()
-        found = _found["build"]
-        ns = None
-        if found is not None and modname in found[1].get("kernels", {}):
-            key = str(found[0])
-            ext = _loaded.get(key)
-            if ext is None:
-                try:
-                    ext = _loaded[key] = _load_extension(found[0], found[1]["module"])
-                except ImportError:
-                    ext = None
-            if ext is not None:
-                ns = _Namespace(modname, ext, found[1]["kernels"][modname])
-        _loaded[modname] = ns if ns is not None else importlib.import_module(f"{__package__}.{modname}")
+        spec, ext = _extension()
+        if ext is not None and modname in spec.get("kernels", {}):
+            _loaded[modname] = _Namespace(modname, ext, spec["kernels"][modname])
+        else:
+            _loaded[modname] = importlib.import_module(f"{__package__}.{modname}")
     return _loaded[modname]
 
 
