@@ -68,7 +68,7 @@ def test_arguments_of_other_types_are_run_by_numba_with_the_same_result():
     vel = rng.normal(size=(n, 2))
     mass, vol, area = rng.uniform(1, 2, n), rng.uniform(0.5, 1, n), rng.uniform(0.2, 0.4, n)
     stress = rng.normal(size=(n, 3))
-    ref = np.zeros((20, 30, len(mpm.GRID_FIELDS)))
+    ref = mpm.new_grid(20, 30)
     tiles = mpm.new_tiles(20, 30)
     args = (vel, mass, vol, area, stress, 0.0, 0.0, 1.0, 1.0)
     jit.p2g_o2(pos, *args, ref, 0.1, tiles, False)

@@ -18,6 +18,7 @@ import pytest
 
 from dampm_kratos.dampm.rheology import savage_hutter_k
 from dampm_kratos.kernels import basal, mpm
+from dampm_kratos.kernels.layout import GRID_STRIDE
 
 
 SEEDS = [0, 1, 2]
@@ -92,6 +93,31 @@ def test_p2g_matches_reference(seed, order, by_cell):
     got = _p2g(mpm.p2g, s)
     for name, a, b in zip(mpm.GRID_FIELDS, got, ref):
         assert close(a, b), name
+
+
+@pytest.mark.parametrize("order", ORDERS)
+def test_p2g_on_every_grid_layout(order):
+    """The solver's padded grid (``mpm.new_grid``: GRID_STRIDE doubles per node, the quadratic kernel's
+    one vector per node), the references' 7 fields and a Fortran-ordered padded grid (both through a padded
+    copy) hold the same deposit, added to what the grid held; the pad stays 0."""
+    s = State(5, order, n=3000)
+    args = (s.pos, s.vel, s.mass, s.volume, s.area, s.stress)
+    kw = dict(gx0=s.gx0, gy0=s.gy0, dx=s.dx, dy=s.dy, order=order)
+    start = np.random.default_rng(1).normal(size=(s.ny, s.nx, 7))
+    padded = mpm.new_grid(s.ny, s.nx)
+    assert padded.shape[-1] == GRID_STRIDE and padded.flags.c_contiguous
+    padded[..., :7] = start
+    seven = start.copy()
+    fortran = np.asfortranarray(padded)
+    for g in (padded, seven, fortran):
+        mpm.p2g(*args, g, **kw)
+    ref = start.copy()
+    mpm.p2g_reference(*args, ref, **kw)
+    for g in (padded, seven, fortran):
+        for k, name in enumerate(mpm.GRID_FIELDS):
+            assert close(g[..., k], ref[..., k]), name
+    assert not padded[..., 7].any() and not fortran[..., 7].any()
+    np.testing.assert_allclose(seven, padded[..., :7], rtol=1e-14, atol=1e-12 * np.abs(ref).max())
 
 
 @pytest.mark.parametrize("order", ORDERS)

@@ -298,7 +298,7 @@ class Solver:
         self.box = box = self.balance.local_box(act)
         j0, i0, ny, nx = box
         gx0, gy0 = t.x0 + i0 * t.dx, t.y0 + j0 * t.dy
-        grid = np.zeros((ny, nx, len(mpm.GRID_FIELDS)))     # interleaved: one cache line per node
+        grid = mpm.new_grid(ny, nx)     # interleaved, padded: one cache line per node
         p = self.p
         pos, vel = p["position"], p["velocity"]
         # the tiles of nodes the particles reach (and the exchanges use): only their nodes are updated and

@@ -46,7 +46,7 @@ KERNELS = {
 }
 #: the sources whose text the machine code depends on (the kernels, what they inline, this file, and the
 #: builder in ../warmup.py, which sets the flags and the CPU features), relative to this folder
-SOURCES = ("mpm_compiled.py", "basal.py", "layout.py", "jit.py", "interp_compiled.py", "columns_compiled.py",
+SOURCES = ("mpm_compiled.py", "simd.py", "basal.py", "layout.py", "jit.py", "interp_compiled.py", "columns_compiled.py",
            "aot.py", "../warmup.py")
 EXTENSION = "_dampm_aot"
 SPEC = "_dampm_aot.json"

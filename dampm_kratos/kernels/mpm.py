@@ -571,9 +571,21 @@ def split_apply_reference(idx, n0, pos, footprint, ids, mass, volume, area, flag
 # --- dispatch: the compiled kernels (numba is a dependency) -----------------------------------------------------
 # built ahead of time where a valid build exists (kernels/aot.py: no numba import), else numba's JIT and cache
 from . import aot as _aot  # noqa: E402
-from .layout import TILE_SHIFT  # noqa: E402
+from .layout import GRID_STRIDE, TILE_SHIFT  # noqa: E402
 
 _c = _aot.module("mpm_compiled")
+
+
+def new_grid(ny, nx):
+    """Zeroed P2G accumulators for a box of ``ny x nx`` nodes, shape ``(ny, nx, GRID_STRIDE)``: the
+    fields of :data:`GRID_FIELDS` and one pad (always 0), one 64-byte line per node — the layout the
+    compiled quadratic P2G adds into with one vector per node (``kernels/simd.py``)."""
+    return np.zeros((ny, nx, GRID_STRIDE))
+
+
+def _strided(grid):
+    """True when ``grid`` is the compiled quadratic P2G's own layout (:func:`new_grid`)."""
+    return grid.shape[-1] == GRID_STRIDE and grid.dtype == np.float64 and grid.flags.c_contiguous
 
 
 #: nodes per tile side (:data:`~.layout.TILE_SHIFT`): P2G marks the tiles it deposits in, the grid
@@ -613,6 +625,12 @@ def p2g(pos, vel, mass, volume, area, stress, grid, *, gx0, gy0, dx, dy, order, 
         if not mark:
             tiles.fill(1)
     if order != 1:
+        if not _strided(grid):          # another layout (the references' 7 fields): through a padded copy
+            work = new_grid(grid.shape[0], grid.shape[1])
+            _c.p2g_o2(pos, vel, mass, volume, area, stress, float(gx0), float(gy0), float(dx), float(dy), work,
+                      spread_min_area(dx, dy), tiles, mark)
+            grid += work[..., :grid.shape[-1]]
+            return None
         return _c.p2g_o2(pos, vel, mass, volume, area, stress, float(gx0), float(gy0), float(dx), float(dy), grid,
                          spread_min_area(dx, dy), tiles, mark)
     f = _c.p2g_o1
@@ -636,6 +654,7 @@ def g2p(pos, vel, volume, area, height, stress, slope, nodes, *, gx0, gy0, dx, d
         g, k_earth, k_act=-1.0, k_pass=-1.0, reproject=True, thickness=THICKNESS_PARTICLES, footprint=None):
     """Compiled :func:`g2p_reference`."""
     f = _c.g2p_o1 if order == 1 else _c.g2p_o2
+    nodes = np.ascontiguousarray(nodes)     # the quadratic kernel's vector loads (kernels/simd.py)
     if footprint is None:
         footprint = np.zeros((len(pos), 4), np.float32)
     f(pos, vel, volume, volume, area, height, stress, slope, nodes, float(gx0), float(gy0), float(dx),
@@ -662,6 +681,7 @@ def g2p_accounted(pos, vel, mass, volume, area, height, stress, slope, nodes, va
     if footprint is None:
         footprint, split2 = np.zeros((len(pos), 4), np.float32), 0.0
     f = _c.g2p_o1 if order == 1 else _c.g2p_o2
+    nodes = np.ascontiguousarray(nodes)     # the quadratic kernel's vector loads (kernels/simd.py)
     return f(pos, vel, mass, volume, area, height, stress, slope, nodes, float(gx0), float(gy0), float(dx),
              float(dy), int(j0), int(i0), float(dt), float(flip), float(rho), float(g), float(k_earth),
              float(k_act), float(k_pass), bool(reproject), int(thickness), footprint,

@@ -20,7 +20,8 @@ import numpy as np
 
 from .basal import COULOMB, FRICTIONLESS, H_DRY, VOELLMY, resist
 from .jit import numba
-from .layout import TILE_SHIFT
+from .layout import GRID_STRIDE, TILE_SHIFT
+from .simd import g2p_stencil, p2g_stencil
 
 FASTMATH = {"nsz", "arcp", "contract", "afn", "reassoc"}
 _resist = numba.njit(cache=True, inline="always")(resist)
@@ -244,9 +245,16 @@ def p2g_o2(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy, grid, spread_
     pass; otherwise a second pass spreads it over the (at most 4 x 4) nodes the two points reach.
     Columns of area below ``spread_min_area`` [m²] are point-sampled (``mpm.SPREAD_MIN``). The tiles of
     the nodes a particle can reach (its cell -1 to +2, the spread included; marked as its base node -1 to
-    +3) are marked in ``tiles`` when ``mark``, once per run of particles with one base node."""
+    +3) are marked in ``tiles`` when ``mark``, once per run of particles with one base node.
+
+    ``grid`` has :data:`~.simd.GRID_STRIDE` doubles per node (C order; the pad stays 0)."""
+    if grid.shape[2] != GRID_STRIDE:
+        raise ValueError("p2g_o2: the grid needs GRID_STRIDE (8) doubles per node")
     idx = 1.0 / dx
     idy = 1.0 / dy
+    nxg = np.uint64(grid.shape[1])
+    S8 = np.uint64(GRID_STRIDE)
+    row = S8 * nxg
     U0 = np.uint64(0)
     U1 = np.uint64(1)
     U3 = np.uint64(3)
@@ -292,21 +300,11 @@ def p2g_o2(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy, grid, spread_
             else:
                 vx_ = (0.0, 0.0, 0.0)
                 vy_ = (0.0, 0.0, 0.0)
-        for aa in range(3):
-            j = bj + np.uint64(aa)
-            for bb in range(3):
-                i = bi + np.uint64(bb)
-                w = wy[aa] * wx[bb]
-                gwx = wy[aa] * dwx[bb] * idx
-                gwy = dwy[aa] * wx[bb] * idy
-                ws = vy_[aa] * vx_[bb]
-                grid[j, i, 0] += w * m
-                grid[j, i, 1] += w * mvx
-                grid[j, i, 2] += w * mvy
-                grid[j, i, 3] -= sxx * gwx + sxy * gwy
-                grid[j, i, 4] -= sxy * gwx + syy * gwy
-                grid[j, i, 5] += ws * vol
-                grid[j, i, 6] += ws * a
+        # the 3 x 3 nodes, one 8-lane vector each (kernels/simd.py): w A + gwx B + gwy C + ws D
+        p2g_stencil(grid, (bj * nxg + bi) * S8, row, wy, wx, (dwy[0] * idy, dwy[1] * idy, dwy[2] * idy),
+                    (dwx[0] * idx, dwx[1] * idx, dwx[2] * idx), vy_, vx_,
+                    (m, mvx, mvy, 0.0, 0.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0, -sxx, -sxy, 0.0, 0.0, 0.0),
+                    (0.0, 0.0, 0.0, -sxy, -syy, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0, 0.0, vol, a, 0.0))
         if not inside:
             si, sx, nx = _w2pair(fx, ex)
             sj, sy, ny = _w2pair(fy, ey)
@@ -603,33 +601,19 @@ def g2p_o2(pos, vel, mass, volume, area, height, stress, slope, nodes, gx0, gy0,
     xmin = ymin = np.inf
     xmax = ymax = -np.inf
     n_hist = hist.shape[0]
+    if nodes.shape[2] < (5 if thickness == 1 else 4):     # the vector loads read fields 0-3 (and 4)
+        raise ValueError("g2p_o2: the nodes lack fields of NODE_FIELDS")
+    nxn = np.uint64(nodes.shape[1])
+    nfn = np.uint64(nodes.shape[2])
     for p in range(pos.shape[0]):
         fx = (pos[p, 0] - gx0) * idx
         fy = (pos[p, 1] - gy0) * idy
         bi, wx, dwx = _w2(fx)
         bj, wy, dwy = _w2(fy)
-        vpx = vpy = dvx = dvy = 0.0
-        l00 = l01 = l10 = l11 = 0.0
-        hg = 0.0
-        for aa in range(3):
-            j = bj + np.uint64(aa)
-            for bb in range(3):
-                i = bi + np.uint64(bb)
-                w = wy[aa] * wx[bb]
-                gwx = wy[aa] * dwx[bb] * idx
-                gwy = dwy[aa] * wx[bb] * idy
-                vx = nodes[j, i, 0]
-                vy = nodes[j, i, 1]
-                vpx += w * vx
-                vpy += w * vy
-                dvx += w * nodes[j, i, 2]
-                dvy += w * nodes[j, i, 3]
-                l00 += vx * gwx
-                l01 += vx * gwy
-                l10 += vy * gwx
-                l11 += vy * gwy
-                if thickness == 1:
-                    hg += w * nodes[j, i, 4]
+        # the stencil's sums, a 4-lane vector per node (kernels/simd.py)
+        vpx, vpy, dvx, dvy, l00, l10, l01, l11, hg = g2p_stencil(
+            nodes, (bj * nxn + bi) * nfn, nxn * nfn, nfn, wy, wx, (dwy[0] * idy, dwy[1] * idy, dwy[2] * idy),
+            (dwx[0] * idx, dwx[1] * idx, dwx[2] * idx), np.uint8(thickness == 1))
         # bilinear terrain gradient at the old position (its DTM cell lies inside the 3 x 3 stencil)
         ci = np.uint64(fx)
         cj = np.uint64(fy)
