@@ -5,8 +5,8 @@ Configurations (each in a fresh process, ``NUMBA_NUM_THREADS=1``):
 
 - N = 10^5 and 10^6 particles, linear and quadratic B-spline shape functions, one rank;
 - the same on 2 ranks (``mpiexec -n 2``): speed-up against one rank;
-- the active-region claim: the same flow on the full DTM and on a DTM cropped to half its area around
-  the flow — the cost per step must not follow the DTM size.
+- the active-region claim: the same flow on the full DTM and on a DTM cropped to the flow's extent (with a margin)
+  around it — the cost per step must not follow the DTM size.
 
 A run starts from the release (Algorithm 1), takes ``--warm`` untimed steps (JIT cache, first touch,
 the flow gets going), then times ``--steps`` calls of ``Solver.advance`` (the same steps on 1 and 2
@@ -31,6 +31,8 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+#: margin [m] around the flow's final extent of the active-region crop
+CROP_MARGIN = 150.0
 ROOT = HERE.parent
 CASE = ROOT / "cases" / "alr_runout" / "case.toml"
 DATA = ROOT.parent / "shared" / "data" / "avaAlr" / "avaAlr.tif"
@@ -67,11 +69,18 @@ def worker(n, shape, steps, warm, bbox):
     if abs(m_now - m0) > 1e-9 * m0:   # the same state on any number of ranks: nothing may leave while timed
         raise SystemExit(f"bench_solver: {m0 - m_now:.6g} kg left the DTM during the timed steps; time fewer")
     rss = dec.allreduce(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0, "sum")
+    pos = sol.p["position"]           # the flow's extent at the end (the active-region crop is made from it)
+    ext = dec.allreduce_fields({"xmax": pos[:, 0].max(initial=-1e300), "ymax": pos[:, 1].max(initial=-1e300),
+                                "mxmin": -pos[:, 0].min(initial=1e300), "mymin": -pos[:, 1].min(initial=1e300)},
+                               "max")
+    t = terrain
     if dec.rank == 0:
         print(json.dumps({"n": n_now, "shape": shape, "ranks": dec.size, "steps": steps, "seconds": el,
                           "ms_per_step": 1e3 * el / steps, "particle_steps_per_s": psteps / el, "n_start": n0,
                           "bytes_per_particle": rss * 1024 / n_now, "dtm": list(terrain.shape),
-                          "active_box": list(sol.box), "time": sol.time}))
+                          "active_box": list(sol.box), "time": sol.time,
+                          "flow_bbox": [-ext["mxmin"], -ext["mymin"], ext["xmax"], ext["ymax"]],
+                          "dtm_bbox": [t.x0, t.y0, t.x0 + (t.nx - 1) * t.dx, t.y0 + (t.ny - 1) * t.dy]}))
 
 
 def run(cfg, args):
@@ -128,8 +137,14 @@ def main():
                 print(f"N={r['n']:>8} {shape:9} ranks={ranks}: {r['particle_steps_per_s']:.3g} particle-steps/s "
                       f"(best of {len(rs)}), {r['ms_per_step']:.2f} ms/step (median {r['ms_per_step_median']:.2f}), "
                       f"{r['bytes_per_particle']:.0f} B/particle", flush=True)
-    # active region: the full DTM against a crop of half its area around the flow (same flow, same steps)
-    crop = "[255400.0, 378600.0, 256700.0, 381880.0]"
+    # active region: the full DTM against a crop around the flow (same flow, same steps): the flow's extent at
+    # the end of the full-DTM run with a margin of CROP_MARGIN, within the DTM (a fixed crop went stale when the
+    # case's release changed: the flow left it during the timed steps)
+    full = run({"n": 100_000, "shape": "quadratic", "ranks": 1, "bbox": ""}, a)
+    fb, db = full["flow_bbox"], full["dtm_bbox"]
+    box = [max(fb[0] - CROP_MARGIN, db[0]), max(fb[1] - CROP_MARGIN, db[1]),
+           min(fb[2] + CROP_MARGIN, db[2]), min(fb[3] + CROP_MARGIN, db[3])]
+    crop = "[" + ", ".join(f"{v:.1f}" for v in box) + "]"
     dtm = []
     best = {}
     for _ in range(a.repeat):
@@ -189,8 +204,10 @@ def _results_md(out):
     lines += ["", "Targets (issue 3, fastest runs): " + "; ".join(verdict) + "."]
     d = out["dtm_size"]
     lines += ["", f"Active region: the same flow on the full DTM ({d[0]['dtm'][1]} x {d[0]['dtm'][0]} nodes) costs "
-              f"{d[0]['ms_per_step']:.2f} ms/step, on a crop of about half its area ({d[1]['dtm'][1]} x {d[1]['dtm'][0]}) "
-              f"{d[1]['ms_per_step']:.2f} ms/step (ratio {d[0]['ms_per_step'] / d[1]['ms_per_step']:.2f}).", ""]
+              f"{d[0]['ms_per_step']:.2f} ms/step, on a crop around the flow ({d[1]['dtm'][1]} x {d[1]['dtm'][0]}) "
+              f"{d[1]['ms_per_step']:.2f} ms/step (ratio {d[0]['ms_per_step'] / d[1]['ms_per_step']:.2f}; the crop "
+              f"is the flow's extent after the timed steps with {CROP_MARGIN:g} m around it, "
+              f"{d[1]['dtm'][0] * d[1]['dtm'][1] / (d[0]['dtm'][0] * d[0]['dtm'][1]):.0%} of the DTM's nodes).", ""]
     from _common import update_results_md
     update_results_md(HERE / "RESULTS.md", "\n".join(lines), "## DAMPM solver")
 

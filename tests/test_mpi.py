@@ -213,9 +213,9 @@ def traced_set_bounds(self, axis, bounds):
     set_bounds(self, axis, bounds)
     log["rank"] = self.rank
     log["bounds"].append([int(axis)] + [int(b) for b in self.bounds])
-def traced_migrate(self, send):
+def traced_migrate(self, send, *args, **kw):
     log["sent"].append(sum(len(d["id"]) for d in send if d is not None))
-    return migrate(self, send)
+    return migrate(self, send, *args, **kw)
 D.MPIDecomposition.set_bounds, D.MPIDecomposition.migrate = traced_set_bounds, traced_migrate
 split = S.Solver._split
 def traced_split(self, idx, *args, **kw):
@@ -765,3 +765,46 @@ def test_slurm_script_resubmits_itself_until_the_run_finishes(runs, tmp_path):
     assert [(s["ranks"], s["exit_code"]) for s in m["segments"]] == [(2, 75), (3, 0)]
     assert m["segments"][1]["restart_from"] and "--restart" in m["segments"][1]["argv"]
     assert_same_state(runs.full(name, 1), out, what="the Slurm chain vs an uninterrupted run")
+
+
+MIGRATE = r'''
+import json, sys
+import numpy as np
+from dampm_kratos.parallel.decomposition import make_decomposition
+dec = make_decomposition()
+r, size = dec.rank, dec.size
+layout = {"id": (np.dtype(np.int64), ()), "position": (np.dtype(np.float64), (2,)),
+          "footprint": (np.dtype(np.float32), (4,)), "flag": (np.dtype(np.uint8), ())}
+def particles(src, dst):
+    k = (3 * src + dst) % 4          # some pairs send nothing
+    if k == 0:
+        return None
+    rng = np.random.default_rng(10 * src + dst)
+    return {"id": np.arange(k) + 1000 * src + 100 * dst, "position": rng.normal(size=(k, 2)),
+            "footprint": rng.normal(size=(k, 4)).astype(np.float32), "flag": rng.integers(0, 255, k).astype(np.uint8)}
+send = [None if d == r else particles(r, d) for d in range(size)]
+packed = dec.migrate(send, layout)
+pickled = dec.migrate(send)
+ok = len(packed) == len(pickled) and all(
+    set(a) == set(b) and all(a[k].dtype == b[k].dtype and np.array_equal(a[k], b[k]) for k in a)
+    for a, b in zip(packed, pickled))
+want = [particles(s, r) for s in range(size) if s != r and particles(s, r) is not None]
+ok = ok and len(want) == len(packed) and all(np.array_equal(w["id"], g["id"]) for w, g in zip(want, packed))
+with open(sys.argv[1] + f".{r}.json", "w") as fh:
+    json.dump({"rank": r, "ok": bool(ok), "got": [len(g["id"]) for g in packed]}, fh)
+'''
+
+
+def test_packed_migration_equals_the_pickled_one(launcher, tmp_path):
+    """The migration's packed exchange (one Alltoallv of every field of every particle, by the store's
+    layout) delivers on 3 ranks exactly what pickling the dicts delivers: every field, dtype and row, in rank
+    order, none from a rank that sent nothing."""
+    cmd, _ = launcher
+    script = tmp_path / "migrate.py"
+    script.write_text(MIGRATE)
+    cp = subprocess.run(cmd + ["-n", "3", sys.executable, str(script), str(tmp_path / "m")], capture_output=True,
+                        text=True, timeout=TIMEOUT, env=_env(), cwd=Path(__file__).resolve().parents[1])
+    assert cp.returncode == 0, cp.stderr[-3000:]
+    rows = [json.loads((tmp_path / f"m.{r}.json").read_text()) for r in range(3)]
+    assert sorted(r["rank"] for r in rows) == [0, 1, 2]
+    assert all(r["ok"] for r in rows), rows

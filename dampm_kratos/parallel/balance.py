@@ -159,7 +159,7 @@ class StripBalancer:
             idx = out[dest == r]
             if len(idx):
                 send[r] = store.take(idx)
-        got = self.dec.migrate(send)
+        got = self.dec.migrate(send, store.layout())
         store.remove(out, distinct_sorted=True)
         for d in got:
             store.append(d)

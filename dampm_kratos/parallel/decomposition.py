@@ -157,7 +157,13 @@ class Decomposition:
         visits only marked tiles) updates them whatever this rank's own particles reached."""
         raise NotImplementedError
 
-    def migrate(self, send: list) -> list:
+    def migrate(self, send: list, layout: dict | None = None) -> list:
+        """Exchange particles: ``send[r]`` (a dict of arrays of one length, or None) goes to rank r; returns
+        the dicts received, in rank order (none for a rank that sent nothing). Collective.
+
+        ``layout`` (``{name: (dtype, trailing shape)}``, every rank the same: the particle store's
+        :meth:`~dampm_kratos.particles.store.ParticleStore.layout`) lets the arrays travel as one packed
+        buffer per rank pair; without it the dicts are pickled."""
         raise NotImplementedError
 
 
@@ -194,7 +200,7 @@ class SerialDecomposition(Decomposition):
     def mark_exchanged(self, tiles, box, tile):
         return None
 
-    def migrate(self, send):
+    def migrate(self, send, layout=None):
         return [d for d in send if d is not None]
 
 
@@ -313,11 +319,56 @@ class MPIDecomposition(Decomposition):
             else:
                 tiles[t0:t1, :] = 1
 
-    def migrate(self, send):
-        """Exchange particles: ``send[r]`` (a dict of arrays, or None) goes to rank r; returns the dicts
-        received. Collective: every rank calls it in the same step (the solver decides from a global count)."""
-        got = self.comm.alltoall(send)
-        return [d for d in got if d is not None and len(next(iter(d.values())))]
+    def migrate(self, send, layout=None):
+        """Exchange particles (see :meth:`Decomposition.migrate`). Collective: every rank calls it in the same
+        step (the solver decides from a global count).
+
+        With ``layout``: the counts in one ``Alltoall``, then every field of every particle in one ``Alltoallv``
+        (counts in particles, of an MPI datatype of one particle's bytes; fields ordered by item size, so that
+        the 8-byte ones stay aligned), instead of pickling the dicts (benchmarks/RESULTS.md, "Migration").
+        Without it the dicts are pickled."""
+        if layout is not None:
+            got = self._migrate_packed(send, layout)
+        else:
+            got = [d for d in self.comm.alltoall(send) if d is not None]
+        return [d for d in got if len(next(iter(d.values())))]
+
+    def _migrate_packed(self, send, layout):
+        names = sorted(layout, key=lambda k: (-np.dtype(layout[k][0]).itemsize, k))
+        sizes = [np.dtype(layout[k][0]).itemsize * int(np.prod(layout[k][1], dtype=np.int64)) for k in names]
+        row = sum(sizes)
+        counts = np.array([0 if d is None else len(d[names[0]]) for d in send], dtype=np.int32)
+        rcounts = np.empty_like(counts)
+        self.comm.Alltoall(counts, rcounts)
+        sbuf = np.empty(int(counts.sum()) * row, dtype=np.uint8)
+        at = 0
+        for d, c in zip(send, counts.tolist()):
+            for k, nb in zip(names, sizes):
+                if c:
+                    a = np.ascontiguousarray(d[k], dtype=layout[k][0]).reshape(-1).view(np.uint8)
+                    if a.size != c * nb:
+                        raise ValueError(f"migrate: field '{k}' has {a.size} bytes for {c} particles, "
+                                         f"its layout {layout[k]} needs {c * nb}")
+                    sbuf[at:at + a.size] = a
+                    at += a.size
+        rbuf = np.empty(int(rcounts.sum()) * row, dtype=np.uint8)
+        # counts in particles, of a datatype of one particle's bytes: no int overflow below 2**31 particles
+        rowtype = self._MPI.BYTE.Create_contiguous(row).Commit()
+        try:
+            self.comm.Alltoallv([sbuf, counts, rowtype], [rbuf, rcounts, rowtype])
+        finally:
+            rowtype.Free()
+        got, at = [], 0
+        for c in rcounts.tolist():
+            if not c:
+                continue
+            d = {}
+            for k, nb in zip(names, sizes):
+                dt, shape = layout[k]
+                d[k] = rbuf[at:at + c * nb].view(dt).reshape((c,) + tuple(shape))
+                at += c * nb
+            got.append(d)
+        return got
 
 
 def make_decomposition(use_mpi: bool | None = None) -> Decomposition:

@@ -55,6 +55,10 @@ class ParticleStore:
         """View of a work array, shape (n,)."""
         return self._x[name][: self.n]
 
+    def layout(self) -> dict:
+        """``{field: (dtype, trailing shape)}`` of the schema's arrays (what a migration packs)."""
+        return {k: (a.dtype, a.shape[1:]) for k, a in self._a.items()}
+
     def take(self, index) -> dict:
         """Copies of the rows ``index`` of every schema field."""
         return {k: a[index] for k, a in self._a.items()}
