@@ -138,7 +138,9 @@ class StripBalancer:
         if cells is None:
             cells = cells_of(axis, slice(None))
         own_lo, own_hi = self.dec.own_limits()
-        out = np.flatnonzero((cells < own_lo) | (cells >= own_hi))
+        # outside [own_lo, own_hi) in one comparison: below own_lo wraps to a large unsigned offset (the
+        # outer limits are ±2**62, so the offsets fit)
+        out = np.flatnonzero((cells - own_lo).view(np.uint64) >= np.uint64(own_hi - own_lo))
         self.migrate(store, out, self.dec.owner_of(cells[out]))
 
     @staticmethod

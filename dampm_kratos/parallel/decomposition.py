@@ -23,6 +23,9 @@ nothing.
 """
 from __future__ import annotations
 
+import functools
+import math
+
 import numpy as np
 
 #: types of the values a step reduces, known to be scalars without asking numpy (the one-rank reduction)
@@ -334,9 +337,7 @@ class MPIDecomposition(Decomposition):
         return [d for d in got if len(next(iter(d.values())))]
 
     def _migrate_packed(self, send, layout):
-        names = sorted(layout, key=lambda k: (-np.dtype(layout[k][0]).itemsize, k))
-        sizes = [np.dtype(layout[k][0]).itemsize * int(np.prod(layout[k][1], dtype=np.int64)) for k in names]
-        row = sum(sizes)
+        names, sizes, row = _packing(tuple((k, np.dtype(dt), tuple(sh)) for k, (dt, sh) in layout.items()))
         counts = np.array([0 if d is None else len(d[names[0]]) for d in send], dtype=np.int32)
         rcounts = np.empty_like(counts)
         self.comm.Alltoall(counts, rcounts)
@@ -369,6 +370,15 @@ class MPIDecomposition(Decomposition):
                 at += c * nb
             got.append(d)
         return got
+
+
+@functools.lru_cache(maxsize=8)
+def _packing(layout: tuple):
+    """``(names, bytes per particle of each, bytes per particle)`` of a migration's packed layout
+    (``((name, dtype, shape), ...)``): the fields by decreasing item size, then name."""
+    fields = sorted(layout, key=lambda f: (-f[1].itemsize, f[0]))
+    sizes = [f[1].itemsize * math.prod(f[2]) for f in fields]
+    return [f[0] for f in fields], sizes, sum(sizes)
 
 
 def make_decomposition(use_mpi: bool | None = None) -> Decomposition:
