@@ -614,6 +614,10 @@ def p2g(pos, vel, mass, volume, area, stress, grid, *, gx0, gy0, dx, dy, order, 
     the linear: the cell's corners) — in a box of fewer than :data:`SPARSE_BELOW` particles per node; a
     denser box has every tile marked.
 
+    ``grid`` is best the padded layout of :func:`new_grid` (the quadratic kernel adds a node as one vector);
+    any other ``(ny, nx, >= 7)`` float array (the references' 7 fields, Fortran order) works through a padded
+    copy added into it.
+
     Returns, for the linear basis, the number of runs of consecutive particles in one cell (the kernel
     keeps a run's corner sums in registers; nothing reorders the particles, so this is a diagnostic of
     their order only), None for the quadratic basis.
@@ -629,7 +633,8 @@ def p2g(pos, vel, mass, volume, area, stress, grid, *, gx0, gy0, dx, dy, order, 
             work = new_grid(grid.shape[0], grid.shape[1])
             _c.p2g_o2(pos, vel, mass, volume, area, stress, float(gx0), float(gy0), float(dx), float(dy), work,
                       spread_min_area(dx, dy), tiles, mark)
-            grid += work[..., :grid.shape[-1]]
+            k = min(grid.shape[-1], GRID_STRIDE)
+            grid[..., :k] += work[..., :k]
             return None
         return _c.p2g_o2(pos, vel, mass, volume, area, stress, float(gx0), float(gy0), float(dx), float(dy), grid,
                          spread_min_area(dx, dy), tiles, mark)
