@@ -40,10 +40,14 @@ from .faults import FaultKind, SolverFault
 _ST = {name: k for k, name in enumerate(mpm.STATS)}
 
 #: cells a particle may stray beyond its rank's strip before it must migrate, per shape-function order:
-#: its stencil must stay inside the local box (strip ± HALO nodes). Linear: nodes c, c+1, so one cell of
-#: slack; a migration then takes every particle outside the strip, and the next is due only when one has
-#: moved a cell past the bound (every 2–3 steps instead of every step). Quadratic: nodes c-1 .. c+2, none.
-SLACK = {1: 1, 2: 0}
+#: its stencil must stay inside the local box (the strip's cells [lo, hi) and HALO nodes either side, nodes
+#: up to hi + HALO - 1). Linear: nodes c, c + 1, so HALO - 1 cells of slack; quadratic: nodes c - 1 … c + 2,
+#: HALO - 2. A migration takes every particle outside the strip, and the next is due only when one has
+#: moved past the slack (every few steps instead of every step)
+SLACK = {1: HALO - 1, 2: HALO - 2}
+#: nodes of the active box beyond the particles' cells on each side (the stencils' reach; independent of
+#: the strips' HALO, so that a one-rank run does not depend on it)
+MARGIN = 2
 #: columns kept away from the DTM edge so that every stencil lies on the grid [cells]
 EDGE = 1
 
@@ -252,10 +256,10 @@ class Solver:
     def active_box(self, ext):
         """Node box ``(j0, j1, i0, i1)`` (half-open) under the particles, with margin."""
         t = self.terrain
-        i0 = int(math.floor((ext.xmin - t.x0) / t.dx)) - HALO
-        i1 = int(math.floor((ext.xmax - t.x0) / t.dx)) + 2 + HALO
-        j0 = int(math.floor((ext.ymin - t.y0) / t.dy)) - HALO
-        j1 = int(math.floor((ext.ymax - t.y0) / t.dy)) + 2 + HALO
+        i0 = int(math.floor((ext.xmin - t.x0) / t.dx)) - MARGIN
+        i1 = int(math.floor((ext.xmax - t.x0) / t.dx)) + 2 + MARGIN
+        j0 = int(math.floor((ext.ymin - t.y0) / t.dy)) - MARGIN
+        j1 = int(math.floor((ext.ymax - t.y0) / t.dy)) + 2 + MARGIN
         return max(j0, 0), min(j1, t.ny), max(i0, 0), min(i1, t.nx)
 
     def _axis_cells(self, axis, index):

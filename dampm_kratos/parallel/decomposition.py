@@ -31,8 +31,10 @@ import numpy as np
 #: types of the values a step reduces, known to be scalars without asking numpy (the one-rank reduction)
 _SCALARS = (float, int, np.float64, np.int64)
 
-#: halo width in nodes on each side of a strip (covers the 3 x 3 stencil of quadratic B-splines)
-HALO = 2
+#: halo width in nodes on each side of a strip: the 3 x 3 stencil of quadratic B-splines needs 2; one more lets
+#: a particle stray a cell past its strip before it must migrate (the solver's SLACK), so that the strips
+#: exchange particles every few steps, not every step (benchmarks/RESULTS.md, "the runs of 2026-12-25")
+HALO = 3
 
 
 def strip_bounds(cells: np.ndarray, lo: int, hi: int, nranks: int, min_width: int) -> np.ndarray:
