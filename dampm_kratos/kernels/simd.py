@@ -12,8 +12,8 @@ as a second one). In process at ~1.4·10⁴ columns on an avaAlr state: P2G 29.7
 G2P 49.5 → 46.3 (benchmarks/RESULTS.md, "SIMD stencils").
 
 The intrinsics take the arrays' data pointers and flat offsets, so they accept only C-ordered float64
-arrays (a typing error for any other layout, not a wrong address), and the kernels that call them check
-the last axis's length. Fast-math flags are the kernels' own (:data:`FLAGS`, as ``mpm_compiled.FASTMATH``:
+arrays, P2G's grid writeable (a typing error otherwise, never a wrong address), and the kernels that call
+them check the last axis's length. Fast-math flags are the kernels' own (:data:`FLAGS`, as ``mpm_compiled.FASTMATH``:
 no ``nnan``/``ninf``, so that the accounting's finiteness tests stay). The additions are made in the scalar
 kernels' order, node after node, so that a sum differs from theirs only by the rounding of the
 multiply-adds' contraction.
@@ -76,7 +76,7 @@ def p2g_stencil(typingctx, grid, k, row, wy, wx, gy, gx, sy, sx, A, B, C, D):
     A, B, C, D : tuple of 8 float
         The per-lane coefficients of ``w``, ``gwx``, ``gwy`` and ``ws``.
     """
-    if not (_c_array(grid, 3) and all(_float_tuple(t, 3) for t in (wy, wx, gy, gx, sy, sx))
+    if not (_c_array(grid, 3) and grid.mutable and all(_float_tuple(t, 3) for t in (wy, wx, gy, gx, sy, sx))
             and all(_float_tuple(t, 8) for t in (A, B, C, D))):
         return None
     sig = types.none(grid, k, row, wy, wx, gy, gx, sy, sx, A, B, C, D)
