@@ -2,8 +2,10 @@
 
 Each kernel has two specialisations, linear (``_o1``, 2 x 2 stencil) and quadratic B-spline (``_o2``,
 3 x 3), written with scalar locals only (no per-call scratch arrays the compiler must assume aliased)
-so that the stencil loops unroll and the weights stay in registers. The grid is one interleaved block
-(:data:`~dampm_kratos.kernels.mpm.GRID_FIELDS` on the last axis: one cache line per node) and the
+so that the stencil loops unroll and the weights stay in registers; the quadratic kernels' 3 x 3 node
+loops are vector instructions (:mod:`~dampm_kratos.kernels.simd`). The grid is one interleaved block
+(:data:`~dampm_kratos.kernels.mpm.GRID_FIELDS` on the last axis, padded to
+:data:`~dampm_kratos.kernels.layout.GRID_STRIDE`: one cache line per node) and the
 terrain gradient another (``slope[..., 0:2]``). G2P optionally ends with the step's accounting (outflow
 test, strip test, reductions, the histogram of particles per cell along the strip axis) on the values
 it just wrote, so a step reads the particles twice, not
@@ -247,7 +249,7 @@ def p2g_o2(pos, vel, mass, volume, area, stress, gx0, gy0, dx, dy, grid, spread_
     the nodes a particle can reach (its cell -1 to +2, the spread included; marked as its base node -1 to
     +3) are marked in ``tiles`` when ``mark``, once per run of particles with one base node.
 
-    ``grid`` has :data:`~.simd.GRID_STRIDE` doubles per node (C order; the pad stays 0)."""
+    ``grid`` has :data:`~.layout.GRID_STRIDE` doubles per node (C order; the pad stays 0)."""
     if grid.shape[2] != GRID_STRIDE:
         raise ValueError("p2g_o2: the grid needs GRID_STRIDE (8) doubles per node")
     idx = 1.0 / dx
