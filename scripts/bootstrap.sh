@@ -24,3 +24,13 @@ if [ ! -f "$stamp" ]; then
   rm -f .venv/.installed-*
   touch "$stamp"
 fi
+# the runout's kernels built ahead of time (README "First run"): after a pull that changed the kernels the
+# build no longer matches them (the JIT serves meanwhile); rebuilt once per state of the sources, and where it
+# cannot be built (no C compiler) the marker keeps later runs from trying again
+aot=$(.venv/bin/python -c 'from dampm_kratos.kernels import aot; print("ok" if aot._find() or not aot.enabled() else aot.stamp())')
+if [ "$aot" != ok ] && [ ! -f ".venv/.aot-tried-$aot" ]; then
+  echo "bootstrap: the kernels changed since their ahead-of-time build; rebuilding it (~20 s)..." >&2
+  .venv/bin/python -m dampm_kratos.warmup || true
+  rm -f .venv/.aot-tried-*
+  touch ".venv/.aot-tried-$aot"
+fi
