@@ -146,9 +146,12 @@ def main():
            min(fb[2] + CROP_MARGIN, db[2]), min(fb[3] + CROP_MARGIN, db[3])]
     crop = "[" + ", ".join(f"{v:.1f}" for v in box) + "]"
     dtm = []
-    best = {}
-    for _ in range(a.repeat):
+    full["bbox"] = "full"
+    best = {"": full}                    # the run that gave the crop is the full DTM's first repetition
+    for rep in range(a.repeat):
         for bbox in ("", crop):
+            if bbox == "" and rep == 0:
+                continue
             r = run({"n": 100_000, "shape": "quadratic", "ranks": 1, "bbox": bbox}, a)
             r["bbox"] = bbox or "full"
             if bbox not in best or r["ms_per_step"] < best[bbox]["ms_per_step"]:

@@ -629,15 +629,14 @@ def p2g(pos, vel, mass, volume, area, stress, grid, *, gx0, gy0, dx, dy, order, 
         if not mark:
             tiles.fill(1)
     if order != 1:
-        if not _strided(grid):          # another layout (the references' 7 fields): through a padded copy
-            work = new_grid(grid.shape[0], grid.shape[1])
-            _c.p2g_o2(pos, vel, mass, volume, area, stress, float(gx0), float(gy0), float(dx), float(dy), work,
-                      spread_min_area(dx, dy), tiles, mark)
+        # another layout (the references' 7 fields, Fortran order) goes through a padded copy
+        work = grid if _strided(grid) else new_grid(grid.shape[0], grid.shape[1])
+        _c.p2g_o2(pos, vel, mass, volume, area, stress, float(gx0), float(gy0), float(dx), float(dy), work,
+                  spread_min_area(dx, dy), tiles, mark)
+        if work is not grid:
             k = min(grid.shape[-1], GRID_STRIDE)
             grid[..., :k] += work[..., :k]
-            return None
-        return _c.p2g_o2(pos, vel, mass, volume, area, stress, float(gx0), float(gy0), float(dx), float(dy), grid,
-                         spread_min_area(dx, dy), tiles, mark)
+        return None
     f = _c.p2g_o1
     return f(pos, vel, mass, volume, area, stress, float(gx0), float(gy0), float(dx), float(dy), grid, tiles, mark)
 

@@ -46,10 +46,10 @@ def _splat(builder, vt, x):
     return builder.shuffle_vector(v, v, ir.Constant(ir.VectorType(_I32, vt.count), [0] * vt.count))
 
 
-def _vector(builder, tup, n):
-    """The LLVM 8-vector of the ``n`` doubles of a numba tuple (zeros beyond)."""
+def _vector(builder, tup):
+    """The LLVM 8-vector of a numba tuple of 8 doubles."""
     v = ir.Constant(_V8, [0.0] * 8)
-    for q in range(n):
+    for q in range(8):
         v = builder.insert_element(v, builder.extract_value(tup, q), ir.Constant(_I32, q))
     return v
 
@@ -84,7 +84,7 @@ def p2g_stencil(typingctx, grid, k, row, wy, wx, gy, gx, sy, sx, A, B, C, D):
     def codegen(context, builder, signature, args):
         g, k_v, row_v, wy_v, wx_v, gy_v, gx_v, sy_v, sx_v, a_v, b_v, c_v, d_v = args
         data = context.make_array(signature.args[0])(context, builder, g).data
-        va, vb, vc, vd = (_vector(builder, t, 8) for t in (a_v, b_v, c_v, d_v))
+        va, vb, vc, vd = (_vector(builder, t) for t in (a_v, b_v, c_v, d_v))
         for a in range(3):
             wya, gya, sya = (builder.extract_value(t, a) for t in (wy_v, gy_v, sy_v))
             base = builder.add(k_v, builder.mul(row_v, ir.Constant(k_v.type, a)))

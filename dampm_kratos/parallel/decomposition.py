@@ -330,7 +330,8 @@ class MPIDecomposition(Decomposition):
 
         With ``layout``: the counts in one ``Alltoall``, then every field of every particle in one ``Alltoallv``
         (counts in particles, of an MPI datatype of one particle's bytes; fields ordered by item size, so that
-        the 8-byte ones stay aligned), instead of pickling the dicts (benchmarks/RESULTS.md, "Migration").
+        the 8-byte ones stay aligned), instead of pickling the dicts (benchmarks/RESULTS.md, "DAMPM solver: the
+        runs of 2026-12-25").
         Without it the dicts are pickled."""
         if layout is not None:
             got = self._migrate_packed(send, layout)
@@ -346,14 +347,15 @@ class MPIDecomposition(Decomposition):
         sbuf = np.empty(int(counts.sum()) * row, dtype=np.uint8)
         at = 0
         for d, c in zip(send, counts.tolist()):
+            if not c:
+                continue
             for k, nb in zip(names, sizes):
-                if c:
-                    a = np.ascontiguousarray(d[k], dtype=layout[k][0]).reshape(-1).view(np.uint8)
-                    if a.size != c * nb:
-                        raise ValueError(f"migrate: field '{k}' has {a.size} bytes for {c} particles, "
-                                         f"its layout {layout[k]} needs {c * nb}")
-                    sbuf[at:at + a.size] = a
-                    at += a.size
+                a = np.ascontiguousarray(d[k], dtype=layout[k][0]).reshape(-1).view(np.uint8)
+                if a.size != c * nb:
+                    raise ValueError(f"migrate: field '{k}' has {a.size} bytes for {c} particles, "
+                                     f"its layout {layout[k]} needs {c * nb}")
+                sbuf[at:at + a.size] = a
+                at += a.size
         rbuf = np.empty(int(rcounts.sum()) * row, dtype=np.uint8)
         # counts in particles, of a datatype of one particle's bytes: no int overflow below 2**31 particles
         rowtype = self._MPI.BYTE.Create_contiguous(row).Commit()
