@@ -721,8 +721,8 @@ def dam_break_case(n=30000, *, ppc=2, cell_factor=1.0, shift=0.0, band=30.0, thr
 def test_dam_break_on_an_incline():
     """3·10⁴ columns at AvaFrame's comparison time (15 s): hL2 ≤ 0.035 on the grid (AvaFrame 0.072), the
     1 cm front within 3 % of the exact one; mass (in the domain + through the lateral edges) conserved to
-    round-off through the splits. Measured: hL2 0.0188, front 96.2 m against 97.5 m (−1.4 %), 30 000 columns
-    split into 46 975."""
+    round-off through the splits. Measured: hL2 0.0177, front 96.2 m against 97.5 m (−1.4 %), 30 000 columns
+    split into 44 686."""
     r = dam_break_case()
     assert r["err"] <= 0.035, r["err"]
     assert abs(r["front"] / r["front_exact"] - 1) <= 0.03, (r["front"], r["front_exact"])

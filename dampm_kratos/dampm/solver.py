@@ -359,7 +359,9 @@ class Solver:
 
     def _split(self, idx, st, hist, own_lo, own_hi):
         """Split the columns ``idx`` (longer than the split length) in two along their longer footprint
-        half-axis ``d``: halves at ``x ∓ d/2`` with half the mass, volume and area, ``d/2``, the same velocity,
+        half-axis ``d``, first shortened to at most half the split length
+        (:func:`~dampm_kratos.kernels.mpm.limit_split_reach`): halves at ``x ∓ d/2`` with half the mass,
+        volume and area, ``d/2``, the same velocity,
         thickness and stress — mass, momentum, volume, centre of mass and kinetic energy are kept exactly.
         A split that would put a half off the usable DTM, or past ``split_levels``, is not made. The halves
         take the ids of the children in a binary tree per initial column (:func:`child_ids`), so the ids do
@@ -368,6 +370,9 @@ class Solver:
         (:func:`~dampm_kratos.kernels.mpm.split_plan`, :func:`~dampm_kratos.kernels.mpm.split_apply`)."""
         t, ph = self.terrain, self.phys
         p = self.p
+        # halves at most half the split length's half from their parent (not from a footprint that grew
+        # unsplit for many steps: mpm.limit_split_reach)
+        mpm.limit_split_reach(p["footprint"], idx, 0.5 * ph.split_length * min(t.dx, t.dy))
         k = mpm.split_plan(idx, p["position"], p["footprint"], p["id"], self.tf.valid_cell, x0=t.x0, y0=t.y0,
                            dx=t.dx, dy=t.dy, nx=t.nx, ny=t.ny, edge=EDGE, max_levels=ph.split_levels)
         if not k:

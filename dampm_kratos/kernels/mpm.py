@@ -35,7 +35,7 @@ __all__ = ["GRID_FIELDS", "NODE_FIELDS", "STATS", "FLAG_KEEP", "FLAG_GONE", "FLA
            "p2g", "grid_update", "g2p", "g2p_accounted", "update_peaks", "column_stats", "stress_reference",
            "FRICTIONLESS", "COULOMB", "VOELLMY", "BINGHAM", "HERSCHEL_BULKLEY", "H_DRY", "THICKNESS_PARTICLES",
            "THICKNESS_GRID", "tangent_projection", "spread_half_width", "spread_min_area", "SPREAD_MIN_SIDE", "split_plan",
-           "split_apply", "ID_BITS", "child_ids"]
+           "split_apply", "limit_split_reach", "ID_BITS", "child_ids"]
 
 #: P2G accumulators, the last axis of the grid block ``grid[..., k]`` (one cache line per node):
 #: mass [kg], momentum x, y [kg m/s], internal force x, y [N], volume [m³], covered plan area [m²]
@@ -510,6 +510,32 @@ def _split_axis_reference(footprint):
     r1, r2 = footprint[:, :2], footprint[:, 2:]
     long1 = np.einsum("ij,ij->i", r1, r1) >= np.einsum("ij,ij->i", r2, r2)
     return np.where(long1[:, None], r1, r2), long1
+
+
+def limit_split_reach(footprint, idx, reach):
+    """Shorten both footprint half-axes of the columns ``idx`` to at most ``reach`` [m] (in place), keeping
+    their directions; returns how many half-axes were shortened.
+
+    Called on the columns about to be split, before :func:`split_plan`: the halves are then placed at most
+    ``reach / 2`` from their parent. A column sheared long but not thinned is not split (its neighbours
+    cover its length: :meth:`~dampm_kratos.dampm.solver.Solver._split_rule`), and its footprint, updated by
+    ``(I + dt L)`` every step, keeps growing — on avaAlr to hundreds of cells, since nothing else reads it.
+    When such a column later thins and is split, halves at ``x ∓ d/2`` of that footprint would move half of
+    its material tens or hundreds of cells in one step (measured before this limit: half the splits of the
+    avaAlr runout moved their halves more than 3.8 cells, the largest 430 cells). With ``reach`` the split
+    length's half (the half-axis at which a split is due) the column is split as if when it first grew
+    past the split length. Mass, momentum, volume, centre of mass and kinetic energy are kept exactly
+    either way (the halves stay symmetric about the parent).
+
+    ``footprint`` float32, shape (n, 4) (``r1x, r1y, r2x, r2y``); ``idx`` int64, shape (k,).
+    """
+    if len(idx) == 0:
+        return 0
+    fp = footprint[idx].astype(np.float64).reshape(-1, 2, 2)
+    length = np.sqrt(np.einsum("kai,kai->ka", fp, fp))
+    scale = np.where(length > reach, reach / np.maximum(length, 1e-300), 1.0)
+    footprint[idx] = (fp * scale[:, :, None]).reshape(-1, 4).astype(np.float32)
+    return int(np.count_nonzero(length > reach))
 
 
 def split_plan_reference(idx, pos, footprint, ids, valid_cell, *, x0, y0, dx, dy, nx, ny, edge, max_levels):
