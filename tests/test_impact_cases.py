@@ -247,8 +247,8 @@ def test_kot_dam_full_run_keeps_every_point_out_of_the_dam():
 
 
 @pytest.mark.xfail(strict=True, reason="lbarrier_mudflow's full run (README, 'Honest doubts'): the impact throws the "
-                   "mud up and out of the L's pocket (33 % of the 3D mass through the 80 m grid's top, 41 % through "
-                   "its sides), 123 points cross the barrier and one is put back onto the ground from 12 m below it")
+                   "mud up and out of the L's pocket (42 % of the 3D mass through the 80 m grid's top, 32 % through "
+                   "its sides), 107 points cross the barrier and one is put back onto the ground from 7.9 m below it")
 def test_lbarrier_full_run_keeps_the_mud_in_the_grid_and_on_its_side_of_the_barrier():
     """What the paper's Section 4.4.2 shows (the barrier contains the mudflow) and this case does not yet."""
     r = _results("lbarrier_mudflow")
