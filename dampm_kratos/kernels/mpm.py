@@ -524,8 +524,8 @@ def limit_split_reach(footprint, idx, reach):
     its material tens or hundreds of cells in one step (measured before this limit: half the splits of the
     avaAlr runout moved their halves more than 3.5 cells, the largest 418 cells; docs/validation.md (n)).
     With ``reach`` the split length's half (the half-axis at which a split is due) the column is split as
-    if when it first grew past the split length. Mass, momentum, volume, centre of mass and kinetic energy are kept exactly
-    either way (the halves stay symmetric about the parent).
+    if when it first grew past the split length. Mass, momentum, volume, centre of mass and kinetic energy
+    are kept exactly either way (the halves stay symmetric about the parent).
 
     ``footprint`` float32, shape (n, 4) (``r1x, r1y, r2x, r2y``); ``idx`` int64, shape (k,).
     """
