@@ -66,7 +66,7 @@ def _kernels_the_tiny_case_skips():
     idx = np.arange(n, dtype=np.int64)
     valid = np.ones((4, 4), bool)
     geo = dict(x0=0.0, y0=0.0, dx=1.0, dy=1.0)
-    k = mpm.split_plan(idx, pos, fp, ids, valid, nx=5, ny=5, edge=1, max_levels=2, **geo)
+    k = mpm.split_plan(idx, pos, fp, ids, valid, nx=5, ny=5, edge=1, max_levels=2, reach=0.5, **geo)
     both = np.concatenate([np.arange(n), idx[:k]])
     mpm.split_apply(idx[:k], n, pos[both], fp[both], ids[both], np.ones(n + k), np.ones(n + k), np.ones(n + k),
                     np.zeros(n + k, np.uint8), np.zeros(n + k, np.int64), np.zeros(1, np.int64), axis=0,

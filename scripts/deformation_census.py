@@ -46,22 +46,21 @@ def main(argv=None):
     case = RunCase.load(a.case, a.set)
     terrain, parts, _, rho = _initial_particles(case, 0)
     would, placed = [], []          # split half-distances [cells]: unlimited rule, as placed
-    limit, apply = getattr(mpm, "limit_split_reach", None), mpm.split_apply
+    plan, apply = mpm.split_plan, mpm.split_apply
 
     def longest_half(fp):
         fp = fp.astype(np.float64).reshape(-1, 2, 2)
         return 0.5 * np.sqrt(np.einsum("kai,kai->ka", fp, fp)).max(1) / min(terrain.dx, terrain.dy)
 
-    def recording_limit(footprint, idx, reach):
-        would.append(longest_half(footprint[idx]))
-        return limit(footprint, idx, reach)
+    def recording_plan(idx, pos, footprint, *args, **kw):
+        would.append(longest_half(footprint[idx]))     # before split_plan limits the reach
+        return plan(idx, pos, footprint, *args, **kw)
 
     def recording_apply(idx, n0, pos, footprint, *args, **kw):
         placed.append(longest_half(footprint[idx]))
         return apply(idx, n0, pos, footprint, *args, **kw)
 
-    if limit is not None:        # (the code before the limit has none: then only the placed distances)
-        mpm.limit_split_reach = recording_limit
+    mpm.split_plan = recording_plan
     mpm.split_apply = recording_apply
     s = Solver(terrain, parts, Physics.from_case(case, rho))
     end = case.time.end if a.until is None else a.until

@@ -479,7 +479,8 @@ def test_tangent_projection_turns_with_the_surface():
 def test_split_kernels_match_reference(seed, nbins):
     """The plan (which columns split: both halves on usable cells, fewer than max_levels splits) and the halves
     (mass, volume, area, footprint, positions, ids, strip flags, cells, histogram, extent) exactly as the
-    numpy references; with one histogram bin (one rank) the histogram is left alone."""
+    numpy references, the footprints first limited to the reach (some half-axes are longer, some not); with
+    one histogram bin (one rank) the histogram is left alone."""
     rng = np.random.default_rng(700 + seed)
     nx, ny, dx, dy, x0, y0 = 40, 30, rng.uniform(0.5, 3.0), rng.uniform(0.5, 3.0), rng.uniform(-1e3, 1e3), 50.0
     valid = rng.random((ny - 1, nx - 1)) > 0.1
@@ -493,11 +494,12 @@ def test_split_kernels_match_reference(seed, nbins):
     out = {}
     for name, plan, apply in (("ref", mpm.split_plan_reference, mpm.split_apply_reference),
                               ("numba", mpm.split_plan, mpm.split_apply)):
-        i = idx.copy()
-        m = plan(i, pos, fp, ids, valid, nx=nx, ny=ny, edge=1, max_levels=3, **geo)
+        i, f = idx.copy(), fp.copy()
+        m = plan(i, pos, f, ids, valid, nx=nx, ny=ny, edge=1, max_levels=3, reach=2.0 * dx, **geo)
         kept = i[:m].copy()
+        limited = f
         # the store's copies of the parents appended (ParticleStore.duplicate), the same fields on both sides
-        state = {"pos": np.concatenate([pos, pos[kept]]), "fp": np.concatenate([fp, fp[kept]]),
+        state = {"pos": np.concatenate([pos, pos[kept]]), "fp": np.concatenate([f, f[kept]]),
                  "ids": np.concatenate([ids, ids[kept]]), "hist": np.full(nbins, 1000, np.int64)}
         r2 = np.random.default_rng(800 + seed)
         state["mass"] = r2.uniform(1, 2, n)[np.r_[np.arange(n), kept]]
@@ -506,8 +508,13 @@ def test_split_kernels_match_reference(seed, nbins):
         state["volume"], state["area"] = state["mass"] * 2.0, state["mass"] * 3.0
         ret = apply(kept, n, state["pos"], state["fp"], state["ids"], state["mass"], state["volume"], state["area"],
                     state["flags"], state["cells"], state["hist"], axis=seed % 2, own_lo=5, own_hi=20, **geo)
-        out[name] = (m, kept, ret, state)
-    (mr, kr, rr, sr), (mg, kg, rg, sg) = out["ref"], out["numba"]
+        out[name] = (m, kept, ret, state, limited)
+    (mr, kr, rr, sr, lr), (mg, kg, rg, sg, lg) = out["ref"], out["numba"]
+    np.testing.assert_array_equal(lg, lr)             # the limited footprints, bit for bit
+    cand = np.zeros(n, bool)
+    cand[idx] = True
+    assert np.array_equal(lr[~cand], fp[~cand]) and not np.array_equal(lr[cand], fp[cand])
+    assert np.all(np.hypot(lr[cand][:, 0::2], lr[cand][:, 1::2]) <= 2.0 * dx * (1 + 1e-6))
     assert 0 < mr < k and mr == mg and np.array_equal(kr, kg)
     assert rr == rg
     for key in sr:

@@ -370,11 +370,11 @@ class Solver:
         (:func:`~dampm_kratos.kernels.mpm.split_plan`, :func:`~dampm_kratos.kernels.mpm.split_apply`)."""
         t, ph = self.terrain, self.phys
         p = self.p
-        # halves at most half the split length's half from their parent (not from a footprint that grew
-        # unsplit for many steps: mpm.limit_split_reach)
-        mpm.limit_split_reach(p["footprint"], idx, 0.5 * ph.split_length * min(t.dx, t.dy))
+        # halves at most half the split length's half from their parent, not from a footprint that grew
+        # unsplit for many steps (reach: mpm.limit_split_reach)
         k = mpm.split_plan(idx, p["position"], p["footprint"], p["id"], self.tf.valid_cell, x0=t.x0, y0=t.y0,
-                           dx=t.dx, dy=t.dy, nx=t.nx, ny=t.ny, edge=EDGE, max_levels=ph.split_levels)
+                           dx=t.dx, dy=t.dy, nx=t.nx, ny=t.ny, edge=EDGE, max_levels=ph.split_levels,
+                           reach=0.5 * ph.split_length * min(t.dx, t.dy))
         if not k:
             return
         idx = idx[:k]

@@ -516,8 +516,8 @@ def limit_split_reach(footprint, idx, reach):
     """Shorten both footprint half-axes of the columns ``idx`` to at most ``reach`` [m] (in place), keeping
     their directions; returns how many half-axes were shortened.
 
-    Called on the columns about to be split, before :func:`split_plan`: the halves are then placed at most
-    ``reach / 2`` from their parent. A column sheared long but not thinned is not split (its neighbours
+    The first part of :func:`split_plan_reference` (the compiled :func:`split_plan` does it in its own loop
+    over the candidates): the halves are then placed at most ``reach / 2`` from their parent. A column sheared long but not thinned is not split (its neighbours
     cover its length: :meth:`~dampm_kratos.dampm.solver.Solver._split_rule`), and its footprint, updated by
     ``(I + dt L)`` every step, keeps growing — on avaAlr to hundreds of cells, since nothing else reads it.
     When such a column later thins and is split, halves at ``x ∓ d/2`` of that footprint would move half of
@@ -538,11 +538,14 @@ def limit_split_reach(footprint, idx, reach):
     return int(np.count_nonzero(length > reach))
 
 
-def split_plan_reference(idx, pos, footprint, ids, valid_cell, *, x0, y0, dx, dy, nx, ny, edge, max_levels):
-    """Which of the columns ``idx`` (longer than the split length) are split: both halves, at ``x ∓ d/2`` with
-    ``d`` the longer footprint half-axis, inside the usable DTM (cells ``edge .. n-2-edge``, valid) and fewer
-    than ``max_levels`` splits so far (ids: :func:`child_ids`). The kept entries are moved to the front of
-    ``idx`` (in order); returns how many."""
+def split_plan_reference(idx, pos, footprint, ids, valid_cell, *, x0, y0, dx, dy, nx, ny, edge, max_levels,
+                         reach):
+    """Which of the columns ``idx`` (longer than the split length) are split, once both footprint half-axes
+    of every one of them are shortened to at most ``reach`` [m] (:func:`limit_split_reach`, in place): both
+    halves, at ``x ∓ d/2`` with ``d`` the longer half-axis, inside the usable DTM (cells ``edge .. n-2-edge``,
+    valid) and fewer than ``max_levels`` splits so far (ids: :func:`child_ids`). The kept entries are moved
+    to the front of ``idx`` (in order); returns how many."""
+    limit_split_reach(footprint, idx, reach)
     d, _ = _split_axis_reference(footprint[idx])
     x = pos[idx]
     _, _, ok = child_ids(ids[idx], max_levels)
@@ -732,10 +735,10 @@ def column_stats(pos, vel, mass, height, g):
     return _c.column_stats(pos, vel, mass, height, float(g))
 
 
-def split_plan(idx, pos, footprint, ids, valid_cell, *, x0, y0, dx, dy, nx, ny, edge, max_levels):
+def split_plan(idx, pos, footprint, ids, valid_cell, *, x0, y0, dx, dy, nx, ny, edge, max_levels, reach):
     """Compiled :func:`split_plan_reference`."""
     return int(_c.split_plan(idx, pos, footprint, ids, valid_cell, float(x0), float(y0), float(dx), float(dy),
-                             int(nx), int(ny), int(edge), int(max_levels)))
+                             int(nx), int(ny), int(edge), int(max_levels), float(reach)))
 
 
 def split_apply(idx, n0, pos, footprint, ids, mass, volume, area, flags, cells, hist, *, x0, y0, dx, dy, axis,

@@ -781,11 +781,20 @@ def _split_axis(footprint, q):
 
 
 @_exact
-def split_plan(idx, pos, footprint, ids, valid_cell, x0, y0, dx, dy, nx, ny, edge, max_levels):
+def split_plan(idx, pos, footprint, ids, valid_cell, x0, y0, dx, dy, nx, ny, edge, max_levels, reach):
     k = 0
     lim = np.int64(1) << max_levels
     for m in range(idx.shape[0]):
         q = idx[m]
+        # both half-axes at most ``reach`` (mpm.limit_split_reach: float64 lengths, float32 stored)
+        for a in (0, 2):
+            rx = np.float64(footprint[q, a])
+            ry = np.float64(footprint[q, a + 1])
+            length = math.sqrt(rx * rx + ry * ry)
+            if length > reach:
+                s = reach / length
+                footprint[q, a] = np.float32(rx * s)
+                footprint[q, a + 1] = np.float32(ry * s)
         if (ids[q] >> 32) + 1 >= lim:
             continue
         _, ddx, ddy = _split_axis(footprint, q)
