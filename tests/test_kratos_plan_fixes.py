@@ -98,11 +98,61 @@ def test_bingham_ground_carries_the_runouts_viscous_wall_shear():
     c = plan.contact["ground"]
     assert np.allclose(c["k_visc"], 3 * 150.0 / h) and np.allclose(c["tau"], 500.0)
     assert "k_visc" not in plan.contact.get("barrier", {}) or not np.any(plan.contact["barrier"]["k_visc"])
+    # by default the depth is the local one: k_visc is the coefficient at the reference depth h, which the
+    # contact rescales every step; "incoming" keeps the one depth for the whole ground
+    assert fr["depth_rule"] == "local" and np.allclose(c["depth"], h)
+    fixed = _plan(parts, terrain, wall, cell=0.5, rheology=rheo, ground_depth="incoming")
+    assert fixed.manifest_parts["grid"]["ground"]["friction"]["depth_rule"] == "incoming"
+    assert np.all(fixed.contact["ground"]["depth"] == 0.0)
+    assert np.array_equal(fixed.contact["ground"]["k_visc"], c["k_visc"])
     # Herschel-Bulkley: k ((2n+1) |v| / (n h))^n; Voellmy and water: none
     hb = basal_resistance({"model": "herschel_bulkley", "tau_y": 100.0, "consistency": 20.0, "exponent": 0.5}, 2.0)
     assert hb["k_visc"] == pytest.approx(20.0 * (2.0 / (0.5 * 2.0)) ** 0.5) and hb["n_visc"] == 0.5
     for r in ({"model": "voellmy", "mu": 0.2, "xi": 1000.0}, {"model": "water"}):
         assert basal_resistance(r, 2.0)["k_visc"] == 0.0
+
+
+def test_plan_depth_is_the_nodal_thickness_of_the_points():
+    """TerrainGrid.plan_depth: a uniform layer of depth H sampled on a lattice gives H at every node it
+    covers (interior and edge nodes: the hat weights' midpoint sums are exact), the volume is kept on a
+    graded plan, and a point's volume goes to its cell's four nodes bilinearly."""
+    from dampm_kratos.kratos.processes.terrain_grid import TerrainGrid
+    g = TerrainGrid(x0=0.0, y0=0.0, h=2.0, dz=0.5, nx=5, ny=3, nz=4, zb=np.zeros((4, 6)))
+    m, H = 4, 1.7                                   # 4 x 4 columns a cell, each of volume (h/4)^2 H
+    xs = (np.arange(5 * m) + 0.5) * (2.0 / m)
+    ys = (np.arange(3 * m) + 0.5) * (2.0 / m)
+    X, Y = np.meshgrid(xs, ys)
+    V = np.full(X.size, (2.0 / m) ** 2 * H)
+    d = g.plan_depth(X.ravel(), Y.ravel(), V)
+    assert d.shape == (4, 6) and np.allclose(d, H, rtol=1e-12)
+    # graded plan lines: the volume is kept, and one point splits bilinearly
+    gg = TerrainGrid(x0=0.0, y0=0.0, h=1.0, dz=0.5, nx=3, ny=2, nz=2, zb=np.zeros((3, 4)),
+                     xs=np.array([0.0, 1.0, 3.0, 6.0]), ys=np.array([0.0, 2.0, 2.5]))
+    rng = np.random.default_rng(3)
+    x, y, v = rng.uniform(0, 6, 50), rng.uniform(0, 2.5, 50), rng.uniform(0.1, 1.0, 50)
+    assert np.sum(gg.plan_depth(x, y, v) * gg.node_plan_areas()) == pytest.approx(v.sum(), rel=1e-13)
+    one = gg.plan_depth([2.0], [0.5], [1.0]) * gg.node_plan_areas()
+    assert one[0, 1] == pytest.approx(0.5 * 0.75) and one[0, 2] == pytest.approx(0.5 * 0.75)
+    assert one[1, 1] == pytest.approx(0.5 * 0.25) and one[1, 2] == pytest.approx(0.5 * 0.25)
+    assert np.count_nonzero(one) == 4
+    assert gg.node_plan_areas().sum() == pytest.approx(6.0 * 2.5)
+
+
+def test_local_wall_shear_follows_the_depth():
+    """k = k_ref (h_ref / h)^n: the Bingham wall shear 3 eta |v| / h at the local depth; rows without a
+    reference depth keep their coefficient."""
+    pytest.importorskip("KratosMultiphysics")
+    from dampm_kratos.kratos.processes.contact import local_wall_shear
+    eta, h_ref = 150.0, 2.27
+    k_ref = np.full(4, 3 * eta / h_ref)
+    h = np.array([0.5, 2.27, 4.0, 1.0])
+    dref = np.array([h_ref, h_ref, h_ref, 0.0])
+    k = local_wall_shear(k_ref, np.ones(4), dref, h)
+    assert np.allclose(k[:3], 3 * eta / h[:3]) and k[3] == k_ref[3]
+    # Herschel-Bulkley: K ((2n+1) / (n h))^n at the local depth
+    n, K = 0.5, 20.0
+    kh = local_wall_shear(np.array([K * ((2 * n + 1) / (n * 2.0)) ** n]), np.array([n]), np.array([2.0]), np.array([0.3]))
+    assert kh[0] == pytest.approx(K * ((2 * n + 1) / (n * 0.3)) ** n)
 
 
 def test_contact_increment_applies_the_viscous_wall_shear_and_never_reverses():

@@ -213,3 +213,29 @@ def test_a_broken_deck_and_a_timeout(small_deck, capsys):
     rc = main(["kratos-run", str(deck), "--allow-edited"])
     err = capsys.readouterr().err
     assert rc == 2 and "before the first step" in err and "Last lines of" in err
+
+
+def test_a_bingham_blocks_wall_shear_takes_the_depth_over_each_node(tmp_path):
+    """--ground-depth local (the default): the ground contact of a Bingham mud computes the depth of the
+    points over each of its nodes every step (TerrainGrid.plan_depth) and scales the viscous wall shear
+    3 eta |v| / h with it. A 2 m x 2 m block, 1 m high (4 x 0.25 m points), sliding down a 20 deg plane on
+    0.5 m cells: the nodes inside its footprint see its depth, its rim nodes (half their hat over the
+    block) about half of it, as the depth-averaged solver's nodal thickness at a flow's edge; "incoming"
+    keeps one depth and records none."""
+    pts, dtm, wall, *_ = write_inputs(tmp_path / "in", slope_deg=20.0, wall=False, speed=2.0)
+    rheo = {"model": "bingham", "tau_y": 50.0, "viscosity": 50.0}
+    res = {}
+    for rule in ("local", "incoming"):
+        man = write_deck(pts, dtm, None, tmp_path / rule, DeckOptions(cell=0.5, rheology=rheo, end_time=0.05,
+                                                                          ground_depth=rule))
+        fr = man["grid"]["ground"]["friction"]
+        assert fr["depth_rule"] == rule and fr["k_visc"] == pytest.approx(3 * 50.0 / fr["depth"])
+        res[rule] = run_deck(tmp_path / rule)
+    d = res["local"]["points"]["wall_shear_depth"]
+    assert res["incoming"]["points"]["wall_shear_depth"] is None
+    assert d["reference"] == pytest.approx(fr["depth"]) and d["median_mean"] is not None
+    last = d["last"]
+    assert last["nodes"] > 20
+    assert 0.95 <= last["max"] <= 1.05 and 0.4 <= last["median"] < 0.95 and last["min"] < 0.5
+    for r in res.values():
+        assert r["complete"] and r["mass_balance_error"] < 1e-12

@@ -7,6 +7,8 @@ import math
 from ..errors import InputError
 
 GROUNDS = ("noslip", "friction", "slip")
+#: where the ground contact takes a yield-stress fluid's flow depth for its viscous wall shear
+GROUND_DEPTHS = ("local", "incoming")
 CONTACTS = ("slip", "noslip")
 FACES = ("xmin", "xmax", "ymin", "ymax")
 FLOW_FACES = ("upstream", "downstream", "left", "right", "lateral")
@@ -86,6 +88,12 @@ class DeckOptions:
         Bottom: contact along the terrain's normal with the basal friction of the runout's rheology
         (Coulomb μ, Voellmy μ and ξ, yield stress τ_y; none for water) — the default; every component
         fixed (no slip); or contact without friction.
+    ground_depth : 'local' | 'incoming'
+        Flow depth ``h`` of a Bingham or Herschel–Bulkley mud's viscous wall shear on the friction ground
+        (``3 η |v_t| / h``, the runout's basal law): the depth of the points over each ground node, every
+        step (default, as the depth-averaged solver takes its nodal thickness), or one depth for the whole
+        ground, the incoming flow's (the 90 % mass quantile of the handed-over thickness; the rule before
+        2026-12-25).
     barrier_contact : 'slip' | 'noslip'
         Barrier faces: contact along their normals (the material slides and may separate; default), or
         every component of the barrier's nodes fixed.
@@ -150,6 +158,7 @@ class DeckOptions:
     runup_factor: float = 1.5
     sides: object = "open"
     ground: str = "friction"
+    ground_depth: str = "local"
     barrier_contact: str = "slip"
     barrier_friction: float = 0.0
     material_model: str = "dampm"
@@ -197,6 +206,9 @@ class DeckOptions:
         self.sides_spec = parse_sides(self.sides)
         if self.ground not in GROUNDS:
             raise InputError(f"ground must be one of {', '.join(GROUNDS)}, got {self.ground!r}", field="--ground")
+        if self.ground_depth not in GROUND_DEPTHS:
+            raise InputError(f"ground depth must be one of {', '.join(GROUND_DEPTHS)}, got {self.ground_depth!r}",
+                             field="--ground-depth")
         if self.barrier_contact not in CONTACTS:
             raise InputError(f"barrier contact must be 'slip' or 'noslip', got {self.barrier_contact!r}",
                              field="--barrier-contact")

@@ -1005,17 +1005,20 @@ def _ground(grid, opts, rheo, fixed_nodes, contact, fixed, W, depth=None) -> dic
                      f"(up to {slope.max():.3g} deg), while the runout had {rheo.get('model')} friction: the 3D phase "
                      "gets no basal resistance there; use --ground friction")
     i, j, _ = grid.node_ijk(ids)
-    hxi = 0.5 * (np.where(i > 0, grid.hx[np.maximum(i - 1, 0)], 0.0) + np.where(i < grid.nx, grid.hx[np.minimum(i, grid.nx - 1)], 0.0))
-    hyj = 0.5 * (np.where(j > 0, grid.hy[np.maximum(j - 1, 0)], 0.0) + np.where(j < grid.ny, grid.hy[np.minimum(j, grid.ny - 1)], 0.0))
-    area = hxi * hyj / np.maximum(normals[:, 2], 1e-3)
+    area = grid.node_plan_areas()[j, i] / np.maximum(normals[:, 2], 1e-3)
     m = len(ids)
+    # the wall shear's depth: over each node every step (the contact scales k_visc from this reference
+    # depth, processes/contact.py) or the incoming flow's for the whole ground
+    local = bool(b["k_visc"]) and opts.ground_depth == "local"
     contact["ground"] = {"kind": "ground", "nodes": ids, "normal": normals, "faces": faces, "mu": np.full(m, b["mu"]),
                          "xi": np.full(m, b["xi"]), "tau": np.full(m, b["tau_y"]),
-                         "k_visc": np.full(m, b["k_visc"]), "n_visc": np.full(m, b["n_visc"]), "area": area,
+                         "k_visc": np.full(m, b["k_visc"]), "n_visc": np.full(m, b["n_visc"]),
+                         "depth": np.full(m, float(depth) if local else 0.0), "area": area,
                          "segment": np.full(m, -1, np.int64), "level": np.zeros(m, np.int64)}
     info.update({"friction": {"mu": b["mu"], "xi": b["xi"] if math.isfinite(b["xi"]) else None, "tau_y": b["tau_y"],
                               "k_visc": b["k_visc"], "n_visc": b["n_visc"],
-                              "depth": float(depth) if b["k_visc"] else None}})
+                              "depth": float(depth) if b["k_visc"] else None,
+                              "depth_rule": (opts.ground_depth if b["k_visc"] else None)}})
     return info
 
 

@@ -449,7 +449,7 @@ def summarize_run(deck: Path, man: dict, t_end: float, wall: float, threads: int
                   "barrier_levels": str(run / "barrier_levels.npy"), "barrier_flow": str(run / "barrier_flow.csv")},
         "force": frc,
         "points": {k: pts.get(k) for k in ("lost_ids", "crossing_ids", "check_every", "max_speed_sampled", "outputs",
-                                          "ground_projection_max")},
+                                          "ground_projection_max", "wall_shear_depth")},
     }
     return s
 

@@ -32,10 +32,11 @@ DECK_FILES = ("ProjectParameters.json", "materials.json", "body.mdpa", "grid.mdp
               "state/grid.json", "state/grid_ground.npy", "barrier.vtu", "barrier_solid.vtu", "barrier.geojson",
               "MainKratos.py")
 PROCESSES = PROCESSES_PACKAGE + "."
-#: one row per contact node (processes/contact.py)
+#: one row per contact node (processes/contact.py); ``depth`` > 0: ``k_visc`` is the coefficient at that
+#: depth [m], scaled by the local depth over the node every step (0: ``k_visc`` as it stands)
 CONTACT_DTYPE = np.dtype([("nodes", "i8"), ("normal", "f8", 3), ("faces", "f8", (4, 3)), ("mu", "f8"), ("xi", "f8"),
-                          ("tau", "f8"), ("k_visc", "f8"), ("n_visc", "f8"), ("area", "f8"), ("segment", "i8"),
-                          ("level", "i8")])
+                          ("tau", "f8"), ("k_visc", "f8"), ("n_visc", "f8"), ("depth", "f8"), ("area", "f8"),
+                          ("segment", "i8"), ("level", "i8")])
 
 
 def write_plan(plan: DeckPlan, out_dir, *, say=None, lap=None) -> dict:

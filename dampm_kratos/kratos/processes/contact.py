@@ -13,7 +13,10 @@ the MPM (Bardenhagen et al. 2000; York et al. 2000):
   ``|Δv_t| = min(|v_t|, μ |Δv_n| + (ρ g |v_t|² / ξ + τ_y + k_v |v_t|^n_v) A Δt / m)`` — Coulomb friction
   ``μ`` of the runout's rheology, Voellmy's turbulent drag ``ξ``, a yield-stress resistance ``τ_y`` and
   a yield-stress fluid's viscous wall shear ``k_v |v_t|^n_v`` (Bingham: ``3 η |v_t| / h``) over the
-  node's contact area ``A`` (each optional per node);
+  node's contact area ``A`` (each optional per node); with a reference ``depth`` ``h_0`` per node the
+  coefficient follows the flow: ``k_v = k_v(h_0) (h_0 / h)^n_v`` with ``h`` the depth of the points over
+  the node (:meth:`TerrainGrid.plan_depth`, from the points' positions and volumes after the previous
+  step's G2P; at least ``DEPTH_FLOOR``) — as the depth-averaged solver takes its nodal thickness;
 - the change reaches the points as the nodal force ``Δf = m Δv / Δt`` (``FORCE_RESIDUAL``, from which
   G2P takes the points' acceleration): in the central-difference scheme a step's force acts on the
   points over a whole step — half in this step's corrector, half in the next step's predictor — so the
@@ -29,7 +32,8 @@ G2P a point found below the ground (round-off on curved ground) is put back on i
 
 Contact data (``contact_folder/contact_S.npy`` for each set ``S``, one row per node): ``nodes`` (node
 id, sorted), ``normal`` (3, local frame), ``mu``, ``xi`` [m/s2, inf: none], ``tau`` [Pa], ``k_visc``
-[Pa (s/m)^n_visc] and ``n_visc`` (viscous wall shear; absent in older decks: none), ``area``
+[Pa (s/m)^n_visc] and ``n_visc`` (viscous wall shear; absent in older decks: none), ``depth`` [m]
+(``k_visc``'s reference depth, 0 or absent: ``k_visc`` as it stands), ``area``
 [m2], ``segment`` (barrier segment of the node, -1 none), ``level`` (node layer k).
 
 Parameters: ``model_part_name``, ``grid_model_part_name``, ``deck_folder``, ``contact_folder``,
@@ -44,6 +48,10 @@ import numpy as np
 
 from . import runtime
 from .common import KM, MPM, NodalField, PointTracker, gauss, load_grid, params_dict
+
+#: smallest local flow depth of the viscous wall shear [m] (a node at the flow's fringe, under a sliver of
+#: a point's volume; the shear is capped at stopping the node's tangential motion anyway)
+DEPTH_FLOOR = 1e-3
 
 
 def Factory(settings, model):
@@ -127,6 +135,15 @@ def contact_increment(p, f, m, normal, mu, xi, tau, area, rho, g, dt, gamma, fac
     return dp, df
 
 
+def local_wall_shear(k_ref, n_visc, depth_ref, depth):
+    """Coefficient of the viscous wall shear ``k |v_t|^n`` at the local flow ``depth`` [m] from the one at
+    the reference depth: ``k = k_ref (depth_ref / depth)^n`` (Bingham ``3 η / h``, Herschel–Bulkley
+    ``K ((2n+1) / (n h))^n``); rows without a reference depth (0) keep ``k_ref``. Arrays of shape (n,)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        k = k_ref * (depth_ref / depth) ** n_visc
+    return np.where(depth_ref > 0.0, k, k_ref)
+
+
 class ContactSet:
     def __init__(self, name, data, grid_model_part):
         self.name = name
@@ -139,6 +156,11 @@ class ContactSet:
         kv = np.asarray(data["k_visc"], dtype=np.float64) if "k_visc" in names else None
         self.k_visc = kv if kv is not None and np.any(kv != 0.0) else None
         self.n_visc = np.asarray(data["n_visc"], dtype=np.float64) if self.k_visc is not None else None
+        dref = np.asarray(data["depth"], dtype=np.float64) if "depth" in names else None
+        #: reference depths of a local wall shear (None: k_visc fixed), and this step's coefficients
+        self.depth_ref = dref if self.k_visc is not None and dref is not None and np.any(dref > 0.0) else None
+        self.k_now = self.k_visc
+        self.depth_now = None
         self.area = np.asarray(data["area"], dtype=np.float64)
         self.segment = np.asarray(data["segment"], dtype=np.int64)
         self.level = np.asarray(data["level"], dtype=np.int64)
@@ -190,6 +212,27 @@ class ContactProcess(KM.Process):
         self.tracker = PointTracker(self.mp)
         runtime.SHARED["contact"] = self
         self.calls = 0
+        self.local = [s for s in self.sets if s.depth_ref is not None]
+        self.depth_last, self.depth_median_sum, self.depth_steps = None, 0.0, 0
+        for s in self.local:
+            i, j, _ = self.grid.node_ijk(s.ids)
+            s.ij = (np.asarray(i), np.asarray(j))
+        self.update_depths()
+
+    def update_depths(self, x=None):
+        """The local flow depth over the nodes of the sets with a local wall shear, and their coefficients
+        (:func:`local_wall_shear`), from the points' positions (local frame, (n, 3), read if not given)
+        and volumes."""
+        if not self.local:
+            return
+        if x is None:
+            x = gauss(self.mp, MPM.MP_COORD).reshape(-1, 3)
+        vol = gauss(self.mp, MPM.MP_VOLUME).reshape(-1) if len(x) else np.zeros(0)
+        h = self.grid.plan_depth(x[:, 0], x[:, 1], vol)
+        for s in self.local:
+            i, j = s.ij
+            s.depth_now = np.maximum(h[j, i], DEPTH_FLOOR)
+            s.k_now = local_wall_shear(s.k_visc, s.n_visc, s.depth_ref, s.depth_now)
 
     # --- hooks (called by MainKratos.py) --------------------------------------------------------------
     @runtime.timed("contact")
@@ -213,8 +256,10 @@ class ContactProcess(KM.Process):
             m = s.m.get()[:, 0]
             p = s.p.get()
             f = s.f.get()
+            if s.depth_now is not None:
+                self._record_depths(s, m)
             dp, df = contact_increment(p, f, m, s.normal, s.mu, s.xi, s.tau, s.area, rho, g, dt, self.gamma, s.faces,
-                                        s.k_visc, s.n_visc)
+                                        s.k_now, s.n_visc)
             s.node_force = -df
             if np.any(dp != 0.0):
                 s.p.set(p + dp)
@@ -225,9 +270,11 @@ class ContactProcess(KM.Process):
     def ExecuteFinalizeSolutionStep(self):
         runtime.check_hooks(self.calls, "the ground and barrier contact")
         if not self.p["ground_set"] or self.p["ground_set"] not in self.by_name:
+            self.update_depths()
             return
         x = gauss(self.mp, MPM.MP_COORD).reshape(-1, 3)
         if not len(x):
+            self.update_depths(x)
             return
         zg = self.grid.ground_at(x[:, 0], x[:, 1])
         eps = 1e-4 * self.grid.dz
@@ -241,7 +288,26 @@ class ContactProcess(KM.Process):
                 xn[2] = zg[k] + eps
                 e = self.mp.GetElement(int(self.tracker.first + rows[k]))
                 e.SetValuesOnIntegrationPoints(MPM.MP_COORD, [KM.Array3(xn)], pi)
+                x[k] = xn
             self.ground_projections += len(below)
+        self.update_depths(x)
+
+    def _record_depths(self, s, m):
+        wet = s.depth_now[m > 0.0]
+        if len(wet):
+            self.depth_last = {"set": s.name, "nodes": int(len(wet)), "min": float(wet.min()),
+                               "median": float(np.median(wet)), "max": float(wet.max())}
+            self.depth_median_sum += self.depth_last["median"]
+            self.depth_steps += 1
+
+    def depth_summary(self):
+        """The local wall-shear depths for the run summary (None without a local wall shear): the nodes
+        carrying material at the last step (count, min, median, max [m]) and the mean over the steps of
+        their median."""
+        if not self.local:
+            return None
+        return {"reference": float(self.local[0].depth_ref.max()), "floor": DEPTH_FLOOR, "last": self.depth_last,
+                "median_mean": self.depth_median_sum / self.depth_steps if self.depth_steps else None}
 
     # --- what the force process reads --------------------------------------------------------------
     def forces(self):

@@ -309,6 +309,7 @@ class PointOutputProcess(KM.Process):
                "series": str(self.folder / "points.pvd"), "outputs": len(self.series),
                "ground_projections": int(contact.ground_projections) if contact is not None else 0,
                "ground_projection_max": float(contact.ground_projection_max) if contact is not None else 0.0,
+               "wall_shear_depth": contact.depth_summary() if contact is not None else None,
                "process_seconds": dict(runtime.TIMERS),
                "process_cpu_seconds": dict(runtime.CPU_TIMERS),
                "runup_max": float(flow[:, 1].max()) if len(flow) else None,

@@ -289,6 +289,47 @@ class TerrainGrid:
         dzk = self.layer[kc]
         return k, kc, (s - self.levels[kc]) / dzk, dzk
 
+    def node_plan_areas(self) -> np.ndarray:
+        """Plan (horizontal) area of each node column's tributary rectangle, shape (ny+1, nx+1) [m2]:
+        half of each adjacent cell along each axis (a quarter cell at a corner)."""
+        ax = np.zeros(self.nx + 1)
+        ax[:-1] += 0.5 * self.hx
+        ax[1:] += 0.5 * self.hx
+        ay = np.zeros(self.ny + 1)
+        ay[:-1] += 0.5 * self.hy
+        ay[1:] += 0.5 * self.hy
+        return ay[:, None] * ax[None, :]
+
+    def plan_depth(self, x, y, volume) -> np.ndarray:
+        """Vertical depth of material over each node column, shape (ny+1, nx+1) [m].
+
+        The points' volumes spread onto the plan nodes with the bilinear hat functions of the plan cells
+        and divided by the nodes' tributary areas, ``h_a = Σ_p V_p N_a(x_p, y_p) / A_a`` — the nodal
+        thickness of the depth-averaged solver's P2G (``Σ V N / A``), here of a 3D point cloud: the total
+        volume is kept (``Σ_a h_a A_a = Σ_p V_p`` for points inside the plan), and a layer of uniform
+        depth ``H`` sampled on a regular lattice gives ``H`` at the nodes it covers. Points outside the
+        plan are clamped onto its edge (their volume is kept).
+
+        Parameters
+        ----------
+        x, y : ndarray (n,), m
+            Local plan coordinates of the points.
+        volume : ndarray (n,), m3
+            Their volumes.
+        """
+        x = np.ravel(np.asarray(x, float))
+        y = np.ravel(np.asarray(y, float))
+        v = np.ravel(np.asarray(volume, float))
+        nx1, ny1 = self.nx + 1, self.ny + 1
+        acc = np.zeros(ny1 * nx1)
+        if len(x):
+            i, a = _cell_of(self.xs, x)
+            j, b = _cell_of(self.ys, y)
+            i1, j1 = np.minimum(i + 1, nx1 - 1), np.minimum(j + 1, ny1 - 1)
+            for jj, ii, w in ((j, i, (1 - a) * (1 - b)), (j, i1, a * (1 - b)), (j1, i, (1 - a) * b), (j1, i1, a * b)):
+                acc += np.bincount(jj * nx1 + ii, weights=v * w, minlength=ny1 * nx1)
+        return acc.reshape(ny1, nx1) / self.node_plan_areas()
+
     # --- point location and shape functions -------------------------------------------------------
     def cell_index(self, pos):
         """Whether points (local coordinates) are inside the grid, and their 0-based element index
