@@ -222,12 +222,18 @@ class ContactProcess(KM.Process):
     def update_depths(self, x=None):
         """The local flow depth over the nodes of the sets with a local wall shear, and their coefficients
         (:func:`local_wall_shear`), from the points' positions (local frame, (n, 3), read if not given)
-        and volumes."""
+        and volumes (the deck material model's, else KRATOS's ``MP_VOLUME``)."""
         if not self.local:
             return
         if x is None:
             x = gauss(self.mp, MPM.MP_COORD).reshape(-1, 3)
-        vol = gauss(self.mp, MPM.MP_VOLUME).reshape(-1) if len(x) else np.zeros(0)
+        mat = runtime.SHARED.get("material")      # the deck's material model tracks the points' volumes
+        if not len(x):
+            vol = np.zeros(0)
+        elif mat is not None:
+            vol = mat.volume(self.tracker.update())
+        else:
+            vol = gauss(self.mp, MPM.MP_VOLUME).reshape(-1)
         h = self.grid.plan_depth(x[:, 0], x[:, 1], vol)
         for s in self.local:
             i, j = s.ij
