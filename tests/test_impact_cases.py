@@ -246,9 +246,10 @@ def test_kot_dam_full_run_keeps_every_point_out_of_the_dam():
     assert _results("kot_dam")["points_crossing_barrier"] == 0
 
 
-@pytest.mark.xfail(strict=True, reason="lbarrier_mudflow's full run (README, 'Honest doubts'): the impact throws the "
-                   "mud up and out of the L's pocket (42 % of the 3D mass through the 80 m grid's top, 32 % through "
-                   "its sides), 107 points cross the barrier and one is put back onto the ground from 7.9 m below it")
+@pytest.mark.xfail(strict=True, reason="lbarrier_mudflow's full run (README, 'Honest doubts'): the 3D mud leaves the "
+                   "grid's ground within the first second and hits the L as a spray, which throws it up and out of "
+                   "the pocket (32 % of the 3D mass through the 80 m grid's top, 27 % through its sides), 72 points "
+                   "cross the barrier and one is put back onto the ground from 2.9 m below it")
 def test_lbarrier_full_run_keeps_the_mud_in_the_grid_and_on_its_side_of_the_barrier():
     """What the paper's Section 4.4.2 shows (the barrier contains the mudflow) and this case does not yet."""
     r = _results("lbarrier_mudflow")
