@@ -239,3 +239,14 @@ def test_a_bingham_blocks_wall_shear_takes_the_depth_over_each_node(tmp_path):
     assert 0.95 <= last["max"] <= 1.05 and 0.4 <= last["median"] < 0.95 and last["min"] < 0.5
     for r in res.values():
         assert r["complete"] and r["mass_balance_error"] < 1e-12
+    # scripts/ground_contact_census.py on the same run: a block on a smooth plane stays on the ground
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    from ground_contact_census import census
+    rows = census(tmp_path / "local", every=0.0)
+    assert len(rows) >= 2 and rows[0]["time"] == 0.0
+    first, last = rows[0], rows[-1]
+    assert last["mass"] == pytest.approx(first["mass"], rel=1e-12)
+    assert first["height_quantiles"][2] == pytest.approx(0.5, abs=0.13)     # 4 layers of 0.25 m: median 0.5 m
+    assert last["height_quantiles"][-1] < 1.05 and last["height_quantiles"][0] > 0.0
+    # (it settles onto the ground at first: the weakly compressible block takes its weight over ~h / c)
+    assert abs(last["normal_velocity_quantiles"][1]) < 0.5 and last["mean_speed"] > 1.5
