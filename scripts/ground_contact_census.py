@@ -27,7 +27,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from dampm_kratos.kratos.processes.terrain_grid import TerrainGrid  # noqa: E402
+from dampm_kratos.kratos.processes.terrain_grid import load_grid  # noqa: E402
 
 
 def _quantiles(values, weights, qs):
@@ -40,8 +40,7 @@ def census(deck, every=0.25):
     """Rows (dicts) of the census, one per snapshot ``every`` seconds apart."""
     import meshio
     deck = Path(deck)
-    meta = json.loads((deck / "state" / "grid.json").read_text())
-    grid = TerrainGrid.from_dict(meta, np.load(deck / "state" / "grid_ground.npy"))
+    grid = load_grid(deck)
     dt = json.loads((deck / "manifest.json").read_text())["time"]["time_step"]
     files = []
     for sub in ("run/points", "run", "run.new/points", "run.new"):

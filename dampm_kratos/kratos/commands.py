@@ -10,6 +10,7 @@ import sys
 import textwrap
 
 from ..errors import InputError
+from .options import GROUND_DEPTHS
 
 DECK_HELP = textwrap.dedent("""\
     A KRATOS MPM deck for the 3D impact phase, for either KRATOS generation (--kratos 10:
@@ -192,7 +193,7 @@ def add_subcommands(sub, formatter):
     g.add_argument("--ground", choices=("friction", "noslip", "slip"), default="friction",
                    help="bottom: contact along the terrain normal with the rheology's basal friction (default), "
                         "every component fixed, or contact without friction")
-    g.add_argument("--ground-depth", choices=("local", "incoming"), default="local",
+    g.add_argument("--ground-depth", choices=GROUND_DEPTHS, default="local",
                    help="flow depth h of a Bingham / Herschel-Bulkley mud's viscous wall shear (3 eta |v| / h) on the "
                         "friction ground: the depth of the points over each ground node, every step (default, as "
                         "the runout's nodal thickness), or the incoming flow's depth for the whole ground")

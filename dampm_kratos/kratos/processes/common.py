@@ -30,7 +30,7 @@ except ImportError:  # KRATOS 9.x: the application's old name
     import KratosMultiphysics.ParticleMechanicsApplication as MPM
     GENERATION = 9
 
-from .terrain_grid import TerrainGrid
+from .terrain_grid import TerrainGrid, load_grid  # noqa: F401  (load_grid: re-exported)
 
 HAS_TENSOR_ADAPTORS = hasattr(KM, "TensorAdaptors") and hasattr(KM.TensorAdaptors, "GaussPointVariableTensorAdaptor")
 _VU = KM.VariableUtils()
@@ -131,12 +131,6 @@ def node_ids(nodes) -> np.ndarray:
 
 def element_ids(model_part) -> np.ndarray:
     return np.fromiter((e.Id for e in model_part.Elements), dtype=np.int64, count=model_part.NumberOfElements())
-
-
-def load_grid(deck=".") -> TerrainGrid:
-    deck = Path(deck)
-    meta = json.loads((deck / "state" / "grid.json").read_text())
-    return TerrainGrid.from_dict(meta, np.load(deck / "state" / "grid_ground.npy"))
 
 
 def load_points(deck=".") -> np.ndarray:

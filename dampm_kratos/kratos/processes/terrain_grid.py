@@ -27,7 +27,9 @@ counter-clockwise seen from above, then the upper face in the same order.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 
@@ -428,3 +430,10 @@ class TerrainGrid:
                    int(d["nz"]), zb, tuple(d.get("origin", (0.0, 0.0))),
                    np.asarray(d["levels"], float) if "levels" in d else None, float(d.get("angle", 0.0)),
                    np.asarray(d["xs"], float) if "xs" in d else None, np.asarray(d["ys"], float) if "ys" in d else None)
+
+
+def load_grid(deck=".") -> TerrainGrid:
+    """The grid of a deck folder (``state/grid.json`` and ``state/grid_ground.npy``); needs no KRATOS."""
+    deck = Path(deck)
+    meta = json.loads((deck / "state" / "grid.json").read_text())
+    return TerrainGrid.from_dict(meta, np.load(deck / "state" / "grid_ground.npy"))
