@@ -90,6 +90,7 @@ class KratosSection(Section):
     sides: str = key("open", doc="grid faces: open, walls (the lateral faces by the flow direction), or FACE=KIND,... (--sides)", kind="str")
     ground: str = key("friction", doc="bottom: contact with the rheology's basal friction, every component fixed, or contact without friction (--ground)", kind="str", choices=GROUNDS)
     ground_depth: str = key("local", doc="flow depth of a mud's viscous wall shear on the friction ground: over each node, every step, or the incoming flow's for the whole ground (--ground-depth)", kind="str", choices=GROUND_DEPTHS)
+    ground_smoothing: float = key(0.0, doc="standard deviation of a Gaussian smoothing the DTM under the grid; the points keep their height above the ground (--ground-smoothing; 0: the DTM as it is)", dim="length", lo=0.0)
     rheology: str | None = key(None, doc="material of the deck (--rheology; default: the run's, recorded with the points, else water)", kind="str", choices=DECK_RHEOLOGIES)
     mu: float | None = key(None, doc="Coulomb friction coefficient (--mu)", lo=0.0)
     xi: float | None = key(None, doc="Voellmy turbulence coefficient (--xi)", dim="acceleration", lo=0.0, lo_open=True)

@@ -558,13 +558,18 @@ class Couple:
                                  f"{self.out} --restart latest (after changing what made KRATOS fail)") from None
         w2 = _time.perf_counter()
         run = self.interval_dir(k) / "run"
-        end = np.load(run / "end_state.npy")
+        # a deck on a smoothed ground (kratos.ground_smoothing) ends in its frame: back onto the DTM's ground
+        # before the points meet the runout or the next deck (which moves them again)
+        from ..kratos.ground_smoothing import to_dtm_frame
+        sigma = kc.ground_smoothing or 0.0
+        end = to_dtm_frame(np.load(run / "end_state.npy"), self.terrain, sigma)
         before = self.points
         self.points = ex.points_from_end_state(end, before)
         self.points.attrs.update(before.attrs)
         # the points KRATOS erased when they left its grid (through the top: splash): back to the runout at the
         # next exchange from their last position in the grid, with the velocity they had (not lost to the event)
         gone = np.load(run / "lost_state.npy") if (run / "lost_state.npy").exists() else None
+        gone = to_dtm_frame(gone, self.terrain, sigma)
         self.pending = ex.points_from_end_state(gone, before) if gone is not None and len(gone) else ex.empty_points()
         returned = float(self.pending["mass"].sum()) if len(self.pending) else 0.0
         lost = float(summ.get("mass_lost") or 0.0)

@@ -119,7 +119,7 @@ def cmd_kratos_deck(a) -> int:
                        layer_growth=a.layer_growth, grid_angle=a.grid_angle,
                        region=tuple(_floats(a.region, "--region", 4)) if a.region else None,
                        grid_height=a.grid_height, runup_factor=a.runup_factor, sides=a.sides, ground=a.ground,
-                       ground_depth=a.ground_depth,
+                       ground_depth=a.ground_depth, ground_smoothing=a.ground_smoothing,
                        barrier_contact=a.barrier_contact, barrier_friction=a.barrier_friction,
                        material_model=a.material_model, internal_friction=a.internal_friction,
                        bulk_viscosity=a.bulk_viscosity, smagorinsky=a.smagorinsky, cohesion=a.cohesion,
@@ -197,6 +197,10 @@ def add_subcommands(sub, formatter):
                    help="flow depth h of a Bingham / Herschel-Bulkley mud's viscous wall shear (3 eta |v| / h) on the "
                         "friction ground: the depth of the points over each ground node, every step (default, as "
                         "the runout's nodal thickness), or the incoming flow's depth for the whole ground")
+    g.add_argument("--ground-smoothing", type=float, default=0.0, metavar="M",
+                   help="standard deviation of a Gaussian that smooths the DTM under the grid (default 0: the DTM "
+                        "as it is); the points keep their height above the ground. On a DTM as fine as the cell the "
+                        "raw ground folds at every node line and fast flow takes off there (docs/kratos.md)")
     g = q.add_argument_group("material")
     g.add_argument("--rheology", choices=("water", "frictionless", "coulomb", "voellmy", "bingham", "herschel_bulkley"),
                    help="default: the run's (recorded in the points' source), else water")

@@ -94,6 +94,10 @@ class DeckOptions:
         step (default, as the depth-averaged solver takes its nodal thickness), or one depth for the whole
         ground, the incoming flow's (the 90 % mass quantile of the handed-over thickness; the rule before
         2026-12-25).
+    ground_smoothing : float, m
+        Standard deviation of a Gaussian that smooths the DTM before the grid samples it (0: the DTM as
+        it is, the default). The points keep their height above the ground and their velocity its
+        tangency; the end state is in the smoothed frame (:mod:`.ground_smoothing`).
     barrier_contact : 'slip' | 'noslip'
         Barrier faces: contact along their normals (the material slides and may separate; default), or
         every component of the barrier's nodes fixed.
@@ -159,6 +163,7 @@ class DeckOptions:
     sides: object = "open"
     ground: str = "friction"
     ground_depth: str = "local"
+    ground_smoothing: float = 0.0
     barrier_contact: str = "slip"
     barrier_friction: float = 0.0
     material_model: str = "dampm"
@@ -209,6 +214,10 @@ class DeckOptions:
         if self.ground_depth not in GROUND_DEPTHS:
             raise InputError(f"ground depth must be one of {', '.join(GROUND_DEPTHS)}, got {self.ground_depth!r}",
                              field="--ground-depth")
+        if not (isinstance(self.ground_smoothing, (int, float)) and not isinstance(self.ground_smoothing, bool)
+                and 0 <= self.ground_smoothing < 1e4):
+            raise InputError(f"ground smoothing must be a length >= 0 m, got {self.ground_smoothing!r}",
+                             field="--ground-smoothing", fix="e.g. 10 (m, a Gaussian's standard deviation), or 0 for none")
         if self.barrier_contact not in CONTACTS:
             raise InputError(f"barrier contact must be 'slip' or 'noslip', got {self.barrier_contact!r}",
                              field="--barrier-contact")

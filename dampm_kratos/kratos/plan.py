@@ -225,6 +225,14 @@ def plan_deck(parts, terrain, barrier, opts: DeckOptions, *, inputs: dict, ppath
     P = _sorted_points(parts)
     n0 = len(P["id"])
     _check_inside_dtm(P, terrain)
+    raw_terrain = terrain
+    if opts.ground_smoothing:
+        # the grid's ground from the smoothed DTM, the points moved with it (kratos/ground_smoothing.py);
+        # from here on `terrain` (and `ground`) is the deck's ground
+        from . import ground_smoothing
+        terrain = ground_smoothing.smoothed_terrain(raw_terrain, opts.ground_smoothing)
+        P["position"], P["velocity"] = ground_smoothing.to_smoothed_frame(P["position"], P["velocity"],
+                                                                            raw_terrain, terrain)
     flow = _flow_stats(P, ground, g, W)
     h = opts.cell or _nice(2.0 * float(np.median(P["size"])))
     dz_max = opts.cell_z or h
@@ -441,6 +449,16 @@ def plan_deck(parts, terrain, barrier, opts: DeckOptions, *, inputs: dict, ppath
     for w in walls["sets"]:
         fixed.append(w)
     ground_info = _ground(grid, opts, rheo, bar["fixed_nodes"], contact, fixed, W, depth=flow["h_in"])
+    ground_info["smoothing"] = None
+    if opts.ground_smoothing:
+        from . import ground_smoothing
+        foot = None
+        if bfp is not None:
+            rings = [np.asarray(g_.exterior.coords) for g_ in getattr(bfp, "geoms", [bfp])]
+            fxy = np.vstack(rings)
+            foot = (fxy[:, 0], fxy[:, 1])
+        ground_info["smoothing"] = ground_smoothing.summary(raw_terrain, terrain, opts.ground_smoothing, PX, PY,
+                                                             P["position"][:, :2], foot)
 
     # --- the barrier's flow classes
     columns = _column_classes(grid, segs, barrier, to_map, h, ground) if segs else None

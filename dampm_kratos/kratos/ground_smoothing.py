@@ -1,0 +1,157 @@
+"""The 3D grid's ground from a Gaussian-smoothed DTM, and the points moved with it (``kratos.ground_smoothing``).
+
+Why: the deck's ground is the DTM sampled at the grid's plan nodes, a bilinear surface with a fold at every
+node line. On a 5 m DTM at 5 m cells those folds are the raster's own roughness, and mud arriving at
+20-30 m/s leaves every convex fold at about ``v sin(Δθ)``: on ``cases/lbarrier_mudflow`` the 3D mud lifts
+off the ground within a second of the hand-over (its README). The depth-averaged solver never sees this
+(its particles follow the terrain by construction). Smoothing the DTM by a Gaussian of standard deviation
+``σ`` before the grid samples it removes the folds shorter than ~``σ``: a wave of length ``λ`` keeps the
+fraction ``exp(-2 π² σ² / λ²)`` of its amplitude (``σ`` = 10 m: a 20 m wave 0.7 %, a 100 m valley 82 %).
+
+What moves with the ground, so that the flow sees the same terrain relative to itself:
+
+- every point keeps its height above the ground: ``z' = z + Δ(x, y)``, ``Δ = Z_σ - Z`` (both bilinear
+  on the DTM's nodes), and its velocity stays tangent in the same way: ``w' = w + u·∇Δ`` (``u`` the
+  horizontal velocity; ``∇`` the DTM's central differences, as the conversion's ``vertical_velocity =
+  'terrain'``). Horizontal positions, masses, volumes and horizontal momentum are unchanged;
+- a barrier given by its height above the ground keeps that height (the grid's layers follow the
+  ground); one given by crest elevations keeps its height above the DTM's ground (its crest moves by Δ);
+- the inverse (:func:`to_dtm_frame`) takes a deck's end state back to the DTM's frame before the coupled
+  run hands it to the runout or to the next deck.
+
+The smoothing is a normalised convolution over the DTM's valid nodes (``Σ w Z valid / Σ w valid``, the
+kernel separable, truncated at 4 σ), so nodata never leaks into the ground; its discrete attenuation of a
+sampled sinusoid is the continuous one within ``exp(-2 π² σ² / dx²)`` for ``σ >= dx`` (tests).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..errors import InputError
+
+#: kernel half-width in standard deviations
+TRUNCATE = 4.0
+
+
+def _smooth_axis(a: np.ndarray, w: np.ndarray, axis: int) -> np.ndarray:
+    """``a`` convolved with the symmetric kernel ``w`` (length 2r+1) along ``axis``, zero outside."""
+    r = (len(w) - 1) // 2
+    a = np.moveaxis(a, axis, -1)
+    n = a.shape[-1]
+    pad = np.zeros(a.shape[:-1] + (n + 2 * r,))
+    pad[..., r:r + n] = a
+    out = np.zeros_like(a)
+    for k in range(2 * r + 1):
+        out += w[k] * pad[..., k:k + n]
+    return np.moveaxis(out, -1, axis)
+
+
+def gaussian_kernel(sigma: float, spacing: float) -> np.ndarray:
+    """Normalised sampled Gaussian of standard deviation ``sigma`` [m] on nodes ``spacing`` [m] apart,
+    truncated at :data:`TRUNCATE` σ; shape (2r+1,)."""
+    r = max(1, int(math.ceil(TRUNCATE * sigma / spacing)))
+    s = spacing * np.arange(-r, r + 1)
+    w = np.exp(-0.5 * (s / sigma) ** 2)
+    return w / w.sum()
+
+
+def smoothed_elevation(terrain, sigma: float) -> np.ndarray:
+    """The DTM's elevation smoothed by a Gaussian of standard deviation ``sigma`` [m].
+
+    Parameters
+    ----------
+    terrain : Terrain
+    sigma : float, m
+        > 0.
+
+    Returns
+    -------
+    ndarray, shape (ny, nx), m
+        ``Σ w Z valid / Σ w valid`` over the valid nodes (separable kernel along x and y, each axis with
+        its own node spacing); invalid nodes keep their (filled) elevation.
+    """
+    if not (sigma > 0 and math.isfinite(sigma)):
+        raise InputError(f"ground smoothing must be a positive length, got {sigma!r}", field="kratos.ground_smoothing",
+                         fix="give e.g. '10 m' (a Gaussian's standard deviation), or 0 for the DTM as it is")
+    valid = terrain.valid.astype(float)
+    wx, wy = gaussian_kernel(sigma, terrain.dx), gaussian_kernel(sigma, terrain.dy)
+    num = _smooth_axis(_smooth_axis(terrain.z * valid, wx, 1), wy, 0)
+    den = _smooth_axis(_smooth_axis(valid, wx, 1), wy, 0)
+    out = terrain.z.copy()
+    ok = terrain.valid & (den > 1e-12)
+    out[ok] = num[ok] / den[ok]
+    return out
+
+
+def smoothed_terrain(terrain, sigma: float):
+    """A :class:`~dampm_kratos.io.terrain.Terrain` of the same lattice, CRS, path and valid nodes with
+    the elevation of :func:`smoothed_elevation` (and its own gradient)."""
+    from ..io.terrain import Terrain
+    return Terrain(smoothed_elevation(terrain, sigma), terrain.x0, terrain.y0, terrain.dx, terrain.dy,
+                   terrain.crs, terrain.path, terrain.valid.copy())
+
+
+def shift_at(raw, smooth, x, y):
+    """``(Δ, ∂Δ/∂x, ∂Δ/∂y)`` at map points: the elevation change ``Z_σ - Z`` [m] (bilinear) and its
+    gradient (central differences interpolated bilinearly), each shaped as ``x``."""
+    x = np.ascontiguousarray(np.asarray(x, float).ravel())
+    y = np.ascontiguousarray(np.asarray(y, float).ravel())
+    d = smooth.interpolate(smooth.z, x, y) - raw.interpolate(raw.z, x, y)
+    gx = smooth.interpolate(smooth.dzdx, x, y) - raw.interpolate(raw.dzdx, x, y)
+    gy = smooth.interpolate(smooth.dzdy, x, y) - raw.interpolate(raw.dzdy, x, y)
+    return d, gx, gy
+
+
+def to_smoothed_frame(position, velocity, raw, smooth, sign: float = 1.0):
+    """Points moved with the ground from ``raw`` to ``smooth`` (``sign = -1``: back).
+
+    Parameters
+    ----------
+    position, velocity : ndarray, shape (n, 3), map m and m/s
+    raw, smooth : Terrain
+        The DTM and its smoothed copy (:func:`smoothed_terrain`).
+    sign : +1 or -1
+
+    Returns
+    -------
+    position, velocity : ndarray, shape (n, 3)
+        New arrays: ``z + sign Δ`` and ``w + sign (u ∂Δ/∂x + v ∂Δ/∂y)``; x, y, u, v unchanged.
+    """
+    pos = np.array(position, float, copy=True)
+    vel = np.array(velocity, float, copy=True)
+    if len(pos):
+        d, gx, gy = shift_at(raw, smooth, pos[:, 0], pos[:, 1])
+        pos[:, 2] += sign * d
+        vel[:, 2] += sign * (vel[:, 0] * gx + vel[:, 1] * gy)
+    return pos, vel
+
+
+def to_dtm_frame(state: np.ndarray, terrain, sigma: float) -> np.ndarray:
+    """A deck's end (or lost) state (``run/end_state.npy``, fields ``position`` and ``velocity``, map
+    frame) back on the DTM's ground: the inverse of the move of :func:`to_smoothed_frame`. A copy;
+    ``sigma`` 0 or None returns ``state`` itself."""
+    if not sigma or state is None or not len(state):
+        return state
+    smooth = smoothed_terrain(terrain, sigma)
+    out = state.copy()
+    out["position"], out["velocity"] = to_smoothed_frame(state["position"], state["velocity"], terrain, smooth, -1.0)
+    return out
+
+
+def summary(raw, smooth, sigma, node_x, node_y, points_xy, foot_xy=None) -> dict:
+    """The manifest's ``grid.ground.smoothing``: σ and the elevation change Δ at the grid's plan nodes,
+    the points and (where given) the barrier's footprint vertices [m]."""
+    def stats(x, y):
+        if x is None or not np.size(x):
+            return None
+        d = shift_at(raw, smooth, x, y)[0]
+        return {"min": float(d.min()), "max": float(d.max()), "rms": float(np.sqrt(np.mean(d * d)))}
+    out = {"sigma": float(sigma), "kernel": f"Gaussian, truncated at {TRUNCATE:g} sigma, normalised over valid DTM nodes",
+           "change_at_nodes": stats(node_x, node_y),
+           "change_at_points": stats(points_xy[:, 0], points_xy[:, 1]) if len(points_xy) else None,
+           "change_at_barrier_foot": stats(*foot_xy) if foot_xy is not None else None,
+           "rule": "points keep their height above the ground (z + dZ) and their velocity its tangency (w + u.grad dZ); "
+                   "run/end_state.npy is in this frame (couple moves it back)"}
+    return out
