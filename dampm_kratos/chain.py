@@ -46,7 +46,7 @@ def deck_options(k):
                        layer_growth=k.layer_growth, grid_angle=deg(k.grid_angle),
                        region=tuple(k.region) if k.region else None, grid_height=k.grid_height,
                        runup_factor=k.runup_factor, sides=k.sides, ground=k.ground,
-                       ground_depth=k.ground_depth, ground_smoothing=k.ground_smoothing or 0.0,
+                       ground_depth=k.ground_depth, ground_shear=k.ground_shear, ground_smoothing=k.ground_smoothing or 0.0,
                        barrier_contact=k.barrier_contact,
                        barrier_friction=k.barrier_friction, material_model=k.material_model,
                        internal_friction=deg(k.internal_friction), cohesion=k.cohesion,

@@ -177,3 +177,26 @@ def test_contact_increment_applies_the_viscous_wall_shear_and_never_reverses():
     # without the viscous arrays: the old law, bit for bit
     dp0, df0 = contact_increment(p, f, m, n, zero, np.full(3, np.inf), np.full(3, 50.0), area, 1000.0, 9.81, dt, 0.5)
     assert np.array_equal(df0[0], df[0])
+
+
+def test_a_wet_ground_resists_also_where_the_material_moves_away():
+    """--ground-shear wet (the default): the drag, yield stress and viscous wall shear act at every ground
+    node under material, also where its normal velocity points away this step (it flickers around zero
+    under a flowing layer); Coulomb friction still needs the normal impulse; 'contact' keeps the old rule,
+    and a node without material is never touched."""
+    pytest.importorskip("KratosMultiphysics")
+    from dampm_kratos.kratos.processes.contact import contact_increment
+    n = np.array([[0.0, 0.0, 1.0]] * 3)
+    m = np.array([10.0, 10.0, 0.0])
+    v = np.array([[4.0, 0.0, 0.05], [4.0, 0.0, 0.05], [4.0, 0.0, 0.05]])     # all moving away from the ground
+    p, f = m[:, None] * v, np.zeros((3, 3))
+    one, area, dt = np.ones(3), np.full(3, 0.5), 1e-3
+    mu = np.array([0.0, 0.5, 0.0])
+    args = (p, f, m, n, mu, np.full(3, np.inf), np.full(3, 50.0), area, 1000.0, 9.81, dt, 0.5)
+    _, df_c = contact_increment(*args, k_visc=np.full(3, 200.0), n_visc=one)
+    _, df_w = contact_increment(*args, k_visc=np.full(3, 200.0), n_visc=one, wet=np.ones(3, bool))
+    assert not np.any(df_c)                                           # contact: nothing while it separates
+    dv = df_w * dt / np.where(m > 0, m, 1.0)[:, None]
+    expect = -(50.0 + 200.0 * 4.0) * 0.5 * dt / 10.0
+    assert dv[0, 0] == pytest.approx(expect) and dv[1, 0] == pytest.approx(expect)   # Coulomb adds nothing
+    assert np.all(dv[:, 2] == 0.0) and not np.any(df_w[2])            # no normal change; a dry node untouched

@@ -10,7 +10,7 @@ import sys
 import textwrap
 
 from ..errors import InputError
-from .options import GROUND_DEPTHS
+from .options import GROUND_DEPTHS, GROUND_SHEARS
 
 DECK_HELP = textwrap.dedent("""\
     A KRATOS MPM deck for the 3D impact phase, for either KRATOS generation (--kratos 10:
@@ -119,7 +119,8 @@ def cmd_kratos_deck(a) -> int:
                        layer_growth=a.layer_growth, grid_angle=a.grid_angle,
                        region=tuple(_floats(a.region, "--region", 4)) if a.region else None,
                        grid_height=a.grid_height, runup_factor=a.runup_factor, sides=a.sides, ground=a.ground,
-                       ground_depth=a.ground_depth, ground_smoothing=a.ground_smoothing,
+                       ground_depth=a.ground_depth, ground_shear=a.ground_shear,
+                       ground_smoothing=a.ground_smoothing,
                        barrier_contact=a.barrier_contact, barrier_friction=a.barrier_friction,
                        material_model=a.material_model, internal_friction=a.internal_friction,
                        bulk_viscosity=a.bulk_viscosity, smagorinsky=a.smagorinsky, cohesion=a.cohesion,
@@ -197,6 +198,10 @@ def add_subcommands(sub, formatter):
                    help="flow depth h of a Bingham / Herschel-Bulkley mud's viscous wall shear (3 eta |v| / h) on the "
                         "friction ground: the depth of the points over each ground node, every step (default, as "
                         "the runout's nodal thickness), or the incoming flow's depth for the whole ground")
+    g.add_argument("--ground-shear", choices=GROUND_SHEARS, default="wet",
+                   help="where the friction ground's drag, yield stress and viscous wall shear act: every ground node "
+                        "under material (default, as the runout applies its basal law) or only where the material "
+                        "moves into the ground this step; Coulomb friction always from the normal impulse")
     g.add_argument("--ground-smoothing", type=float, default=0.0, metavar="M",
                    help="standard deviation of a Gaussian that smooths the DTM under the grid (default 0: the DTM "
                         "as it is); the points keep their height above the ground. On a DTM as fine as the cell the "

@@ -9,6 +9,8 @@ from ..errors import InputError
 GROUNDS = ("noslip", "friction", "slip")
 #: where the ground contact takes a yield-stress fluid's flow depth for its viscous wall shear
 GROUND_DEPTHS = ("local", "incoming")
+#: where the ground's rate and yield resistance acts (--ground-shear)
+GROUND_SHEARS = ("wet", "contact")
 CONTACTS = ("slip", "noslip")
 FACES = ("xmin", "xmax", "ymin", "ymax")
 FLOW_FACES = ("upstream", "downstream", "left", "right", "lateral")
@@ -94,6 +96,12 @@ class DeckOptions:
         step (default, as the depth-averaged solver takes its nodal thickness), or one depth for the whole
         ground, the incoming flow's (the 90 % mass quantile of the handed-over thickness; the rule before
         2026-12-25).
+    ground_shear : 'wet' | 'contact'
+        Where the friction ground's resistance other than Coulomb's (Voellmy's turbulent drag, the yield
+        stress, a mud's viscous wall shear) acts: at every ground node under material (default; the
+        depth-averaged solver applies its basal law under the whole flow), or only at the nodes whose
+        material moves into the ground this step (the rule before 2026-12-25). Coulomb friction always
+        comes from the normal impulse.
     ground_smoothing : float, m
         Standard deviation of a Gaussian that smooths the DTM before the grid samples it (0: the DTM as
         it is, the default). The points keep their height above the ground and their velocity its
@@ -163,6 +171,7 @@ class DeckOptions:
     sides: object = "open"
     ground: str = "friction"
     ground_depth: str = "local"
+    ground_shear: str = "wet"
     ground_smoothing: float = 0.0
     barrier_contact: str = "slip"
     barrier_friction: float = 0.0
@@ -214,6 +223,9 @@ class DeckOptions:
         if self.ground_depth not in GROUND_DEPTHS:
             raise InputError(f"ground depth must be one of {', '.join(GROUND_DEPTHS)}, got {self.ground_depth!r}",
                              field="--ground-depth")
+        if self.ground_shear not in GROUND_SHEARS:
+            raise InputError(f"ground shear must be one of {', '.join(GROUND_SHEARS)}, got {self.ground_shear!r}",
+                             field="--ground-shear")
         if not (isinstance(self.ground_smoothing, (int, float)) and not isinstance(self.ground_smoothing, bool)
                 and 0 <= self.ground_smoothing < 1e4):
             raise InputError(f"ground smoothing must be a length >= 0 m, got {self.ground_smoothing!r}",

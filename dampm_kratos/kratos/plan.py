@@ -1031,12 +1031,14 @@ def _ground(grid, opts, rheo, fixed_nodes, contact, fixed, W, depth=None) -> dic
     contact["ground"] = {"kind": "ground", "nodes": ids, "normal": normals, "faces": faces, "mu": np.full(m, b["mu"]),
                          "xi": np.full(m, b["xi"]), "tau": np.full(m, b["tau_y"]),
                          "k_visc": np.full(m, b["k_visc"]), "n_visc": np.full(m, b["n_visc"]),
-                         "depth": np.full(m, float(depth) if local else 0.0), "area": area,
+                         "depth": np.full(m, float(depth) if local else 0.0),
+                         "wet": np.full(m, 1 if opts.ground_shear == "wet" else 0, np.int8), "area": area,
                          "segment": np.full(m, -1, np.int64), "level": np.zeros(m, np.int64)}
     info.update({"friction": {"mu": b["mu"], "xi": b["xi"] if math.isfinite(b["xi"]) else None, "tau_y": b["tau_y"],
                               "k_visc": b["k_visc"], "n_visc": b["n_visc"],
                               "depth": float(depth) if b["k_visc"] else None,
-                              "depth_rule": (opts.ground_depth if b["k_visc"] else None)}})
+                              "depth_rule": (opts.ground_depth if b["k_visc"] else None),
+                              "shear_rule": opts.ground_shear}})
     return info
 
 

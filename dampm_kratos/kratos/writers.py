@@ -35,7 +35,7 @@ PROCESSES = PROCESSES_PACKAGE + "."
 #: one row per contact node (processes/contact.py); ``depth`` > 0: ``k_visc`` is the coefficient at that
 #: depth [m], scaled by the local depth over the node every step (0: ``k_visc`` as it stands)
 CONTACT_DTYPE = np.dtype([("nodes", "i8"), ("normal", "f8", 3), ("faces", "f8", (4, 3)), ("mu", "f8"), ("xi", "f8"),
-                          ("tau", "f8"), ("k_visc", "f8"), ("n_visc", "f8"), ("depth", "f8"), ("area", "f8"),
+                          ("tau", "f8"), ("k_visc", "f8"), ("n_visc", "f8"), ("depth", "f8"), ("wet", "i1"), ("area", "f8"),
                           ("segment", "i8"), ("level", "i8")])
 
 

@@ -16,7 +16,13 @@ the MPM (Bardenhagen et al. 2000; York et al. 2000):
   node's contact area ``A`` (each optional per node); with a reference ``depth`` ``h_0`` per node the
   coefficient follows the flow: ``k_v = k_v(h_0) (h_0 / h)^n_v`` with ``h`` the depth of the points over
   the node (:meth:`TerrainGrid.plan_depth`, from the points' positions and volumes after the previous
-  step's G2P; at least ``DEPTH_FLOOR``) — as the depth-averaged solver takes its nodal thickness;
+  step's G2P; at least ``DEPTH_FLOOR``) — as the depth-averaged solver takes its nodal thickness. The
+  rate and yield terms act at a node in contact, and on a *wet* ground (rows with ``wet`` set, the
+  deck's ``--ground-shear wet``) at every node carrying material, also where it moves away from the
+  ground this step: the depth-averaged solver applies its basal law under the whole flow, and a node's
+  normal velocity flickers around zero under a flowing layer, so gating the wall shear by it dropped most
+  of the resistance (``cases/lbarrier_mudflow``: the mud sped up from 21 to 25 m/s in 2 s on the ``contact``
+  rule, 19 m/s on the ``wet`` one). Coulomb's ``μ |Δv_n|`` needs the normal impulse either way;
 - the change reaches the points as the nodal force ``Δf = m Δv / Δt`` (``FORCE_RESIDUAL``, from which
   G2P takes the points' acceleration): in the central-difference scheme a step's force acts on the
   points over a whole step — half in this step's corrector, half in the next step's predictor — so the
@@ -33,7 +39,8 @@ G2P a point found below the ground (round-off on curved ground) is put back on i
 Contact data (``contact_folder/contact_S.npy`` for each set ``S``, one row per node): ``nodes`` (node
 id, sorted), ``normal`` (3, local frame), ``mu``, ``xi`` [m/s2, inf: none], ``tau`` [Pa], ``k_visc``
 [Pa (s/m)^n_visc] and ``n_visc`` (viscous wall shear; absent in older decks: none), ``depth`` [m]
-(``k_visc``'s reference depth, 0 or absent: ``k_visc`` as it stands), ``area``
+(``k_visc``'s reference depth, 0 or absent: ``k_visc`` as it stands), ``wet`` (1: the rate and yield
+terms act under material in or out of contact; absent: contact only), ``area``
 [m2], ``segment`` (barrier segment of the node, -1 none), ``level`` (node layer k).
 
 Parameters: ``model_part_name``, ``grid_model_part_name``, ``deck_folder``, ``contact_folder``,
@@ -77,7 +84,8 @@ def project_out(v, faces, where=None, sweeps: int = 2):
     return v
 
 
-def contact_increment(p, f, m, normal, mu, xi, tau, area, rho, g, dt, gamma, faces=None, k_visc=None, n_visc=None):
+def contact_increment(p, f, m, normal, mu, xi, tau, area, rho, g, dt, gamma, faces=None, k_visc=None, n_visc=None,
+                      wet=None):
     """Change of the nodal force and end momentum of contact nodes (the arithmetic of the module docstring).
 
     A node is in contact when its end-of-step velocity ``v = p / m`` points into the body. Its normal
@@ -103,6 +111,10 @@ def contact_increment(p, f, m, normal, mu, xi, tau, area, rho, g, dt, gamma, fac
         Normals of the faces meeting at each node (zero rows: none).
     k_visc, n_visc : ndarray (n,), optional
         Viscous wall shear ``k_visc |v_t|^n_visc`` [Pa] (default none).
+    wet : ndarray of bool (n,), optional
+        Nodes whose drag, yield stress and wall shear act whenever they carry material, also when it moves
+        away from the body (a wetted ground: the runout's basal law under the whole flow); elsewhere
+        (default everywhere) only in contact. Coulomb's ``μ |Δv_n|`` needs the contact in either case.
 
     Returns
     -------
@@ -123,7 +135,8 @@ def contact_increment(p, f, m, normal, mu, xi, tau, area, rho, g, dt, gamma, fac
         if k_visc is not None:
             shear = shear + k_visc * vtm ** n_visc
         drag = shear * area * dt / ms
-    drag = np.where(into & np.isfinite(drag), drag, 0.0)
+    acts = into if wet is None else (into | (active & wet))
+    drag = np.where(acts & np.isfinite(drag), drag, 0.0)
     red = np.minimum(vtm, mu * dvn + drag)
     with np.errstate(divide="ignore", invalid="ignore"):
         k = np.where(vtm > 0.0, red / vtm, 0.0)
@@ -159,6 +172,9 @@ class ContactSet:
         dref = np.asarray(data["depth"], dtype=np.float64) if "depth" in names else None
         #: reference depths of a local wall shear (None: k_visc fixed), and this step's coefficients
         self.depth_ref = dref if self.k_visc is not None and dref is not None and np.any(dref > 0.0) else None
+        #: nodes whose resistance acts under material whether or not it presses in (older decks: none)
+        wet = np.asarray(data["wet"], dtype=bool) if "wet" in names else None
+        self.wet = wet if wet is not None and wet.any() else None
         self.k_now = self.k_visc
         self.depth_now = None
         self.area = np.asarray(data["area"], dtype=np.float64)
@@ -265,7 +281,7 @@ class ContactProcess(KM.Process):
             if s.depth_now is not None:
                 self._record_depths(s, m)
             dp, df = contact_increment(p, f, m, s.normal, s.mu, s.xi, s.tau, s.area, rho, g, dt, self.gamma, s.faces,
-                                        s.k_now, s.n_visc)
+                                        s.k_now, s.n_visc, s.wet)
             s.node_force = -df
             if np.any(dp != 0.0):
                 s.p.set(p + dp)
