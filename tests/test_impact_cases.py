@@ -239,8 +239,8 @@ def test_full_run_results_meet_the_cases_goals(name):
 
 
 @pytest.mark.xfail(strict=True, reason="kot_dam's full run of 2026-12-25 (README, 'Honest doubts'): one point of 6989 "
-                   "(id 4656), reaching the dam's toe at 2.2 s, was found inside the dam's cells (0 in the run before "
-                   "the splits' reach was limited)")
+                   "was found inside the dam's cells (id 4656 reaching the dam's toe at 2.2 s in the run on the ground's "
+                   "'contact' rule, id 3699 on the 'wet' rule; 0 in the run before the splits' reach was limited)")
 def test_kot_dam_full_run_keeps_every_point_out_of_the_dam():
     """No 3D point inside the barrier's cells at any check (the contact holds)."""
     assert _results("kot_dam")["points_crossing_barrier"] == 0
