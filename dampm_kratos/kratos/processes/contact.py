@@ -21,8 +21,8 @@ the MPM (Bardenhagen et al. 2000; York et al. 2000):
   deck's ``--ground-shear wet``) at every node carrying material, also where it moves away from the
   ground this step: the depth-averaged solver applies its basal law under the whole flow, and a node's
   normal velocity flickers around zero under a flowing layer, so gating the wall shear by it dropped most
-  of the resistance (``cases/lbarrier_mudflow``: the mud sped up from 21 to 25 m/s in 2 s on the ``contact``
-  rule, 19 m/s on the ``wet`` one). Coulomb's ``μ |Δv_n|`` needs the normal impulse either way;
+  of the resistance (``cases/lbarrier_mudflow`` on its ground smoothed by 20 m: the mud's horizontal speed
+  went from 21.0 to 25.3 m/s in 2 s on the ``contact`` rule, to 19.0 m/s on the ``wet`` one). Coulomb's ``μ |Δv_n|`` needs the normal impulse either way;
 - the change reaches the points as the nodal force ``Δf = m Δv / Δt`` (``FORCE_RESIDUAL``, from which
   G2P takes the points' acceleration): in the central-difference scheme a step's force acts on the
   points over a whole step — half in this step's corrector, half in the next step's predictor — so the
