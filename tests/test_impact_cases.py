@@ -246,10 +246,11 @@ def test_kot_dam_full_run_keeps_every_point_out_of_the_dam():
     assert _results("kot_dam")["points_crossing_barrier"] == 0
 
 
-@pytest.mark.xfail(strict=True, reason="lbarrier_mudflow's full run (README, 'Honest doubts'): the 3D mud leaves the "
-                   "grid's ground within the first second and hits the L as a spray, which throws it up and out of "
-                   "the pocket (32 % of the 3D mass through the 80 m grid's top, 27 % through its sides), 72 points "
-                   "cross the barrier and one is put back onto the ground from 2.9 m below it")
+@pytest.mark.xfail(strict=True, reason="lbarrier_mudflow's full run (README, 'Honest doubts'): on its ground smoothed "
+                   "by 10 m the 3D mud still leaves the ground, more slowly (a quarter of the mass in the bottom layer "
+                   "at 2 s), and keeps ~21 m/s where the depth-averaged run slows to 11 m/s; the impact throws it up "
+                   "and out of the pocket (25 % of the 3D mass through the 80 m grid's top, 14 % through its sides), "
+                   "67 points cross the barrier and one is put back onto the ground from 0.6 m below it")
 def test_lbarrier_full_run_keeps_the_mud_in_the_grid_and_on_its_side_of_the_barrier():
     """What the paper's Section 4.4.2 shows (the barrier contains the mudflow) and this case does not yet."""
     r = _results("lbarrier_mudflow")
