@@ -250,3 +250,32 @@ def test_a_bingham_blocks_wall_shear_takes_the_depth_over_each_node(tmp_path):
     assert last["height_quantiles"][-1] < 1.05 and last["height_quantiles"][0] > 0.0
     # (it settles onto the ground at first: the weakly compressible block takes its weight over ~h / c)
     assert abs(last["normal_velocity_quantiles"][1]) < 0.5 and last["mean_speed"] > 1.5
+
+
+def test_the_first_snapshot_shows_the_start_stress(tmp_path):
+    """The t = 0 ParaView snapshot holds the stress the points start from (a fluid's isotropic pressure of
+    its start volume ratio, p0 = -sigma_zz of the hand-over's geostatic stress), not zeros (it showed zeros
+    before 2026-12-25, so a census of the start read no pressure)."""
+    import meshio
+
+    from dampm_kratos.io.particle_files import write_h5
+    parts, terrain, wall = block_case(slope_deg=0.0)
+    z_top = parts["position"][:, 2].max() + 0.125
+    szz = -1000.0 * 9.81 * (z_top - parts["position"][:, 2])
+    stress = np.zeros((len(parts), 6))
+    stress[:, 0] = stress[:, 1] = 0.5 * szz
+    stress[:, 2] = szz
+    parts["stress"][:] = stress
+    pts = write_h5(tmp_path / "points.h5", parts, attrs={"crs": terrain.crs})
+    from dampm_kratos.io.terrain import write_geotiff
+    dtm = tmp_path / "dtm.tif"
+    write_geotiff(dtm, terrain, terrain.z, description="elevation")
+    write_deck(pts, dtm, None, tmp_path / "deck", DeckOptions(cell=0.5, rheology=WATER, end_time=0.002))
+    run_deck(tmp_path / "deck", plot=False)
+    m0 = meshio.read(tmp_path / "deck" / "run" / "points" / "points_0000000.vtu")
+    order = np.argsort(parts["id"])
+    s0 = m0.point_data["stress"]
+    p0 = -szz[order]
+    assert p0.max() > 5e3
+    np.testing.assert_allclose(s0[:, :3], -np.repeat(p0[:, None], 3, axis=1), rtol=1e-9, atol=1e-6)
+    np.testing.assert_allclose(s0[:, 3:], 0.0, atol=1e-9)

@@ -122,7 +122,12 @@ class PointOutputProcess(KM.Process):
         self.folder.mkdir(parents=True, exist_ok=True)
         for old in self.folder.glob("points_*.vtu"):
             old.unlink()
-        self._write(0.0, 0, rows, pos, vel, mass, vol, None)
+        # the start stress: the deck material model's (a fluid's isotropic pressure of its start volume ratio),
+        # else the handed-over stress the deck holds (both map frame); not zeros
+        mat = runtime.SHARED.get("material")
+        stress0 = mat.stress_map(rows) if mat is not None else np.asarray(self.state["stress"][rows], float) \
+            if "stress" in (self.state.dtype.names or ()) else None
+        self._write(0.0, 0, rows, pos, vel, mass, vol, stress0)
 
     # --- every step ----------------------------------------------------------------------------
     @runtime.timed("output")
