@@ -388,3 +388,29 @@ def test_the_exchange_functions_hand_over_mass_and_momentum_exactly():
     assert (np.diff(got["id"]) > 0).all() and len(got) == len(pts) - 1
     order = np.argsort(pts["id"][keep])
     np.testing.assert_array_equal(got["column"], pts["column"][keep][order])
+
+
+@pytest.mark.slow
+def test_a_smoothed_ground_hands_the_points_back_in_the_dtms_frame(tmp_path):
+    """kratos.ground_smoothing in a coupled run: every deck moves the points onto its smoothed ground and
+    the run moves KRATOS's end state back onto the DTM's before the exchange, so the next deck starts each
+    point that stayed exactly where the last one left it (moved twice, it would be off by the smoothing's
+    change ΔZ), and the mass balances as without it."""
+    _couple(tmp_path / "out", ["kratos.ground_smoothing=1 m"])
+    r = _rows(tmp_path / "out")
+    total = r["runout_mass"] + r["kratos_mass"] + r["runout_outflow"] + r["kratos_lost"] + r["kratos_removed"]
+    np.testing.assert_allclose(total, 40000.0, rtol=1e-13)
+    decks = sorted((tmp_path / "out" / "kratos").glob("interval_*"))
+    assert len(decks) >= 2
+    man = json.loads((decks[0] / "manifest.json").read_text())
+    sm = man["grid"]["ground"]["smoothing"]
+    assert sm["sigma"] == 1.0 and max(-sm["change_at_points"]["min"], sm["change_at_points"]["max"]) > 0.02
+    n_common = 0
+    for a, b in zip(decks[:-1], decks[1:]):
+        end = np.load(a / "run/end_state.npy")
+        nxt = np.load(b / "state/points.npy")
+        common, ia, ib = np.intersect1d(end["id"], nxt["id"], return_indices=True)
+        n_common += len(common)
+        np.testing.assert_allclose(nxt["position"][ib], end["position"][ia], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(nxt["velocity"][ib], end["velocity"][ia], rtol=0, atol=1e-9)
+    assert n_common > 30
