@@ -418,7 +418,8 @@ def test_rheology_of_the_run_is_used_by_default(tmp_path):
     c = np.load(tmp_path / "deck" / "state" / "contact_ground.npy")
     assert np.all(c["mu"] == 0.155) and np.all(c["xi"] == 4000.0)
     assert man["grid"]["ground"]["friction"] == {"mu": 0.155, "xi": 4000.0, "tau_y": 0.0, "k_visc": 0.0,
-                                                 "n_visc": 1.0, "depth": None, "depth_rule": None}
+                                                 "n_visc": 1.0, "depth": None, "depth_rule": None, "shear_rule": "wet"}
+    assert np.all(c["wet"] == 1)
     man = write_deck(parts, terrain, barrier, tmp_path / "deck_k", DeckOptions(cell=0.5, material_model="kratos"))
     p = man["parts"][0]
     assert p["law"] == "HenckyMCPlastic3DLaw"
