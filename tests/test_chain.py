@@ -319,3 +319,21 @@ def test_material_model_keys_reach_the_deck_options():
     with pytest.raises(InputError) as e:
         ChainCase.load(ROOT / "cases/sliding_wall/case.toml", ["kratos.smagorinsky=-1"])
     assert e.value.field == "kratos.smagorinsky"
+
+
+def test_the_kratos_sections_choices_are_the_decks():
+    """config/ may not import the kratos room (docs/architecture.md), so [kratos]'s choice lists repeat the
+    deck options' (and [convert]'s the converter's): they must hold the same values, or a key the deck
+    accepts would be refused by the case file (or the reverse)."""
+    import dampm_kratos.config.chain as cfg
+    import dampm_kratos.convert.columns_to_points as conv
+    import dampm_kratos.kratos.options as deck
+    for name in ("CONTACTS", "GROUNDS", "GROUND_DEPTHS", "GROUND_SHEARS", "MATERIAL_MODELS"):
+        assert set(getattr(cfg, name)) == set(getattr(deck, name)), name
+    for field, values in (("placement", cfg.PLACEMENTS), ("vertical_velocity", cfg.VERTICAL_VELOCITIES),
+                          ("profile", cfg.PROFILES)):
+        for v in values:                                   # every value the case file accepts, the converter does
+            conv.ConvertOptions(0.5, **{field: v}).check()
+        with pytest.raises(InputError):
+            conv.ConvertOptions(0.5, **{field: "nonsense"}).check()
+    assert set(cfg.PLACEMENTS) == set(conv._PLACE) and set(cfg.PROFILES) == set(conv._PROFILE)
