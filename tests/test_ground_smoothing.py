@@ -85,9 +85,9 @@ def test_points_keep_their_height_and_tangency_and_the_move_back_is_exact():
     assert gs.to_dtm_frame(state, raw, 0.0) is state
 
 
-def _bumpy_block(amp=0.4, lam=4.0):
+def _bumpy_block(amp=0.4, lam=4.0, dtm_size=(30, 12)):
     """block_case's block on a plane with a sinusoid of ``amp`` and wavelength ``lam`` along x."""
-    parts, plane, wall = block_case(wall_x=14.0, dtm_size=(30, 12), speed=4.0)
+    parts, plane, wall = block_case(wall_x=14.0, dtm_size=dtm_size, speed=4.0)
     z = plane.z + amp * np.sin(2 * np.pi * (plane.x[None, :] - plane.x0) / lam)
     terrain = Terrain(z, plane.x0, plane.y0, plane.dx, plane.dy, plane.crs)
     p = parts["position"]
@@ -152,3 +152,39 @@ def test_the_key_and_the_flag_are_validated():
     a = build_parser().parse_args(["kratos-deck", "p.h5", "--dtm", "d.tif", "--barrier", "none", "-o", "o",
                                    "--ground-smoothing", "10"])
     assert a.ground_smoothing == 10.0
+
+
+def test_a_window_gives_the_whole_rasters_values_inside_it_and_the_dtm_outside():
+    rng = np.random.default_rng(7)
+    t = _wave(1.0, 13.0, tilt=-0.2)
+    t = Terrain(t.z + rng.normal(0.0, 0.3, t.shape), t.x0, t.y0, t.dx, t.dy, t.crs)
+    full = gs.smoothed_elevation(t, 2.5)
+    win = (60.0, 8.0, 110.0, 30.0)
+    part = gs.smoothed_elevation(t, 2.5, win)
+    X, Y = np.meshgrid(t.x, t.y)
+    inside = (X >= win[0]) & (X <= win[2]) & (Y >= win[1]) & (Y <= win[3])
+    assert np.array_equal(part[inside], full[inside])
+    far = (X < win[0] - 2 * t.dx) | (X > win[2] + 2 * t.dx) | (Y < win[1] - 2 * t.dx) | (Y > win[3] + 2 * t.dx)
+    assert np.array_equal(part[far], t.z[far])
+    assert gs.window_holds(t, win, [70.0, 100.0], [10.0, 28.0])
+    assert not gs.window_holds(t, win, [70.0, 112.0], [10.0, 28.0])
+
+
+def test_the_deck_smooths_only_where_its_grid_reaches_and_gets_the_same_ground(monkeypatch):
+    parts, terrain, wall, _ = _bumpy_block(dtm_size=(120, 12))
+    windows = []
+    real = gs.smoothed_terrain
+
+    def spy(t, sigma, window=None):
+        windows.append(window)
+        return real(t, sigma, window)
+    monkeypatch.setattr(gs, "smoothed_terrain", spy)
+    sm = _plan(parts, terrain, wall, ground_smoothing=1.0)
+    assert len(windows) == 1 and windows[0] is not None          # one windowed smoothing, no fallback
+    x0, _, x1, _ = terrain.footprint
+    assert windows[0][2] - windows[0][0] < 0.5 * (x1 - x0)        # it left most of the raster alone
+    smooth = real(terrain, 1.0)                                     # the whole raster's
+    g = sm.grid
+    I, J = np.meshgrid(np.arange(g.nx + 1), np.arange(g.ny + 1))
+    mxy = g.to_map(np.column_stack([g.xs[I.ravel()], g.ys[J.ravel()]]))
+    assert np.array_equal(g.zb.ravel(), smooth.interpolate(smooth.z, mxy[:, 0], mxy[:, 1]))

@@ -57,7 +57,24 @@ def gaussian_kernel(sigma: float, spacing: float) -> np.ndarray:
     return w / w.sum()
 
 
-def smoothed_elevation(terrain, sigma: float) -> np.ndarray:
+def _window_slices(terrain, window, r):
+    """Index slices of the nodes inside the map rectangle ``window`` (the core) and of the core grown by
+    ``r`` nodes (the input the kernel needs), both clipped to the raster; None for the whole raster."""
+    if window is None:
+        return None
+    x0, y0, x1, y1 = window
+    i0 = max(0, int(math.floor((x0 - terrain.x0) / terrain.dx)) - 1)
+    i1 = min(terrain.nx, int(math.ceil((x1 - terrain.x0) / terrain.dx)) + 2)
+    j0 = max(0, int(math.floor((y0 - terrain.y0) / terrain.dy)) - 1)
+    j1 = min(terrain.ny, int(math.ceil((y1 - terrain.y0) / terrain.dy)) + 2)
+    if i0 >= i1 or j0 >= j1:
+        raise ValueError(f"the smoothing window {window} misses the raster")
+    core = (slice(j0, j1), slice(i0, i1))
+    grown = (slice(max(0, j0 - r[1]), min(terrain.ny, j1 + r[1])), slice(max(0, i0 - r[0]), min(terrain.nx, i1 + r[0])))
+    return core, grown
+
+
+def smoothed_elevation(terrain, sigma: float, window=None) -> np.ndarray:
     """The DTM's elevation smoothed by a Gaussian of standard deviation ``sigma`` [m].
 
     Parameters
@@ -65,6 +82,10 @@ def smoothed_elevation(terrain, sigma: float) -> np.ndarray:
     terrain : Terrain
     sigma : float, m
         > 0.
+    window : (xmin, ymin, xmax, ymax), map m, optional
+        Smooth only the nodes of this rectangle (and one node around it); the others keep the DTM's
+        elevation. Inside it the result is the whole raster's, bit for bit (the kernel's input is taken
+        from 4 σ around it), at the cost of the window instead of the raster's.
 
     Returns
     -------
@@ -75,22 +96,42 @@ def smoothed_elevation(terrain, sigma: float) -> np.ndarray:
     if not (sigma > 0 and math.isfinite(sigma)):
         raise InputError(f"ground smoothing must be a positive length, got {sigma!r}", field="kratos.ground_smoothing",
                          fix="give e.g. '10 m' (a Gaussian's standard deviation), or 0 for the DTM as it is")
-    valid = terrain.valid.astype(float)
     wx, wy = gaussian_kernel(sigma, terrain.dx), gaussian_kernel(sigma, terrain.dy)
-    num = _smooth_axis(_smooth_axis(terrain.z * valid, wx, 1), wy, 0)
+    sl = _window_slices(terrain, window, ((len(wx) - 1) // 2, (len(wy) - 1) // 2))
+    core, grown = sl if sl is not None else ((slice(None), slice(None)), (slice(None), slice(None)))
+    z, valid_b = terrain.z[grown], terrain.valid[grown]
+    valid = valid_b.astype(float)
+    # the kernel along x first, then y, on the grown block; then the core's rows and columns of it
+    num = _smooth_axis(_smooth_axis(z * valid, wx, 1), wy, 0)
     den = _smooth_axis(_smooth_axis(valid, wx, 1), wy, 0)
+    sub = z.copy()
+    ok = valid_b & (den > 1e-12)
+    sub[ok] = num[ok] / den[ok]
     out = terrain.z.copy()
-    ok = terrain.valid & (den > 1e-12)
-    out[ok] = num[ok] / den[ok]
+    gj, gi = grown
+    cj, ci = core
+    rj = slice(cj.start - (gj.start or 0), cj.stop - (gj.start or 0)) if cj.start is not None else slice(None)
+    ri = slice(ci.start - (gi.start or 0), ci.stop - (gi.start or 0)) if ci.start is not None else slice(None)
+    out[core] = sub[rj, ri]
     return out
 
 
-def smoothed_terrain(terrain, sigma: float):
+def smoothed_terrain(terrain, sigma: float, window=None):
     """A :class:`~dampm_kratos.io.terrain.Terrain` of the same lattice, CRS, path and valid nodes with
     the elevation of :func:`smoothed_elevation` (and its own gradient)."""
     from ..io.terrain import Terrain
-    return Terrain(smoothed_elevation(terrain, sigma), terrain.x0, terrain.y0, terrain.dx, terrain.dy,
+    return Terrain(smoothed_elevation(terrain, sigma, window), terrain.x0, terrain.y0, terrain.dx, terrain.dy,
                    terrain.crs, terrain.path, terrain.valid.copy())
+
+
+def window_holds(terrain, window, x, y) -> bool:
+    """Whether every map point ``(x, y)`` interpolates only nodes of :func:`smoothed_elevation`'s
+    ``window`` (and its gradient only nodes one further in)."""
+    if window is None:
+        return True
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    x0, y0, x1, y1 = window
+    return bool(np.all((x >= x0 + terrain.dx) & (x <= x1 - terrain.dx) & (y >= y0 + terrain.dy) & (y <= y1 - terrain.dy)))
 
 
 def shift_at(raw, smooth, x, y):

@@ -225,12 +225,15 @@ def plan_deck(parts, terrain, barrier, opts: DeckOptions, *, inputs: dict, ppath
     P = _sorted_points(parts)
     n0 = len(P["id"])
     _check_inside_dtm(P, terrain)
-    raw_terrain = terrain
+    raw_terrain, smooth_window = terrain, None
     if opts.ground_smoothing:
         # the grid's ground from the smoothed DTM, the points moved with it (kratos/ground_smoothing.py);
-        # from here on `terrain` (and `ground`) is the deck's ground
+        # from here on `terrain` (and `ground`) is the deck's ground. Smoothed only where the grid can
+        # reach (the inputs' box grown by the margin and two cells, both at most ~1.5 x as wide once the
+        # grid is turned); the grid's nodes are checked against it below
         from . import ground_smoothing
-        terrain = ground_smoothing.smoothed_terrain(raw_terrain, opts.ground_smoothing)
+        smooth_window = _smoothing_window(P, barrier, opts, terrain)
+        terrain = ground_smoothing.smoothed_terrain(raw_terrain, opts.ground_smoothing, smooth_window)
         P["position"], P["velocity"] = ground_smoothing.to_smoothed_frame(P["position"], P["velocity"],
                                                                             raw_terrain, terrain)
     flow = _flow_stats(P, ground, g, W)
@@ -310,6 +313,12 @@ def plan_deck(parts, terrain, barrier, opts: DeckOptions, *, inputs: dict, ppath
     LX, LY = np.meshgrid(xs, ys)
     MXY = to_map(np.stack([LX, LY], axis=-1))
     PX, PY = MXY[..., 0], MXY[..., 1]
+    if smooth_window is not None:
+        from . import ground_smoothing
+        if not ground_smoothing.window_holds(terrain, smooth_window, PX, PY):
+            # the grid reaches beyond the smoothed window: the whole raster (the same values inside it)
+            smooth_window = None
+            terrain = ground_smoothing.smoothed_terrain(raw_terrain, opts.ground_smoothing)
     zb = ground(PX, PY)
     if terrain.valid is not None and not terrain.valid.all():
         fx = np.clip(np.rint((PX - terrain.x0) / terrain.dx).astype(int), 0, terrain.nx - 1)
@@ -520,6 +529,27 @@ def plan_deck(parts, terrain, barrier, opts: DeckOptions, *, inputs: dict, ppath
 
 
 # --- stages -------------------------------------------------------------------------------------------
+
+def _smoothing_window(P, barrier, opts, terrain):
+    """Map rectangle that holds every node the grid can have: the points, the barrier's footprint and
+    the region, grown by the margin (default 3 cells) and two cells, each times 1.5 (a turned grid's box
+    is at most sqrt(2) wider), and four DTM nodes."""
+    xy = [P["position"][:, :2]]
+    if barrier is not None:
+        fp = barrier.footprint(lambda x, y: terrain_ground(terrain, x, y))
+        xy.append(np.asarray(fp.bounds, float).reshape(2, 2))
+    if opts.region is not None:
+        xy.append(np.asarray(opts.region, float).reshape(2, 2))
+    xy = np.vstack(xy)
+    h = opts.cell or 2.0 * float(np.median(P["size"])) * 2.0
+    margin = opts.margin if opts.margin is not None else 3 * h
+    grow = 1.5 * (margin + 2 * h) + 4 * max(terrain.dx, terrain.dy)
+    lo, hi = xy.min(axis=0) - grow, xy.max(axis=0) + grow
+    if opts.region is not None:
+        ext = 1.5 * float(np.max(np.ptp(np.asarray(opts.region, float).reshape(2, 2), axis=0)))
+        lo, hi = np.minimum(lo, xy.min(axis=0) - ext), np.maximum(hi, xy.max(axis=0) + ext)
+    return (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
+
 
 def _sorted_points(parts) -> dict:
     ids = parts["id"]
