@@ -188,3 +188,24 @@ def test_the_deck_smooths_only_where_its_grid_reaches_and_gets_the_same_ground(m
     I, J = np.meshgrid(np.arange(g.nx + 1), np.arange(g.ny + 1))
     mxy = g.to_map(np.column_stack([g.xs[I.ravel()], g.ys[J.ravel()]]))
     assert np.array_equal(g.zb.ravel(), smooth.interpolate(smooth.z, mxy[:, 0], mxy[:, 1]))
+
+
+def test_a_grid_beyond_the_window_falls_back_to_the_whole_raster(monkeypatch):
+    """Where the grid's nodes would reach beyond the smoothed window (here forced: a window around the
+    block alone), the deck smooths the whole raster instead, and gets the same ground as ever."""
+    from dampm_kratos.kratos import plan as plan_mod
+    parts, terrain, wall, _ = _bumpy_block(dtm_size=(120, 12))
+    ref = _plan(parts, terrain, wall, ground_smoothing=1.0)
+    p = parts["position"]
+    monkeypatch.setattr(plan_mod, "_smoothing_window", lambda P, b, o, t: gs.points_window(t, p[:, 0], p[:, 1]))
+    windows = []
+    real = gs.smoothed_terrain
+
+    def spy(t, sigma, window=None):
+        windows.append(window)
+        return real(t, sigma, window)
+    monkeypatch.setattr(gs, "smoothed_terrain", spy)
+    sm = _plan(parts, terrain, wall, ground_smoothing=1.0)
+    assert len(windows) == 2 and windows[0] is not None and windows[1] is None
+    assert np.array_equal(sm.grid.zb, ref.grid.zb)
+    assert np.array_equal(sm.points["position"], ref.points["position"])

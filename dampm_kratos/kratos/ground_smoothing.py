@@ -58,17 +58,19 @@ def gaussian_kernel(sigma: float, spacing: float) -> np.ndarray:
 
 
 def _window_slices(terrain, window, r):
-    """Index slices of the nodes inside the map rectangle ``window`` (the core) and of the core grown by
-    ``r`` nodes (the input the kernel needs), both clipped to the raster; None for the whole raster."""
+    """``(core, grown)``: index slices of the nodes inside the map rectangle ``window`` and one node
+    around it (the core; the whole raster for None), and of the core grown by ``r = (rx, ry)`` nodes (the
+    input the kernel needs), both clipped to the raster."""
     if window is None:
-        return None
-    x0, y0, x1, y1 = window
-    i0 = max(0, int(math.floor((x0 - terrain.x0) / terrain.dx)) - 1)
-    i1 = min(terrain.nx, int(math.ceil((x1 - terrain.x0) / terrain.dx)) + 2)
-    j0 = max(0, int(math.floor((y0 - terrain.y0) / terrain.dy)) - 1)
-    j1 = min(terrain.ny, int(math.ceil((y1 - terrain.y0) / terrain.dy)) + 2)
-    if i0 >= i1 or j0 >= j1:
-        raise ValueError(f"the smoothing window {window} misses the raster")
+        i0, i1, j0, j1 = 0, terrain.nx, 0, terrain.ny
+    else:
+        x0, y0, x1, y1 = window
+        i0 = max(0, int(math.floor((x0 - terrain.x0) / terrain.dx)) - 1)
+        i1 = min(terrain.nx, int(math.ceil((x1 - terrain.x0) / terrain.dx)) + 2)
+        j0 = max(0, int(math.floor((y0 - terrain.y0) / terrain.dy)) - 1)
+        j1 = min(terrain.ny, int(math.ceil((y1 - terrain.y0) / terrain.dy)) + 2)
+        if i0 >= i1 or j0 >= j1:
+            raise ValueError(f"the smoothing window {window} misses the raster")
     core = (slice(j0, j1), slice(i0, i1))
     grown = (slice(max(0, j0 - r[1]), min(terrain.ny, j1 + r[1])), slice(max(0, i0 - r[0]), min(terrain.nx, i1 + r[0])))
     return core, grown
@@ -97,8 +99,7 @@ def smoothed_elevation(terrain, sigma: float, window=None) -> np.ndarray:
         raise InputError(f"ground smoothing must be a positive length, got {sigma!r}", field="kratos.ground_smoothing",
                          fix="give e.g. '10 m' (a Gaussian's standard deviation), or 0 for the DTM as it is")
     wx, wy = gaussian_kernel(sigma, terrain.dx), gaussian_kernel(sigma, terrain.dy)
-    sl = _window_slices(terrain, window, ((len(wx) - 1) // 2, (len(wy) - 1) // 2))
-    core, grown = sl if sl is not None else ((slice(None), slice(None)), (slice(None), slice(None)))
+    core, grown = _window_slices(terrain, window, ((len(wx) - 1) // 2, (len(wy) - 1) // 2))
     z, valid_b = terrain.z[grown], terrain.valid[grown]
     valid = valid_b.astype(float)
     # the kernel along x first, then y, on the grown block; then the core's rows and columns of it
@@ -108,11 +109,8 @@ def smoothed_elevation(terrain, sigma: float, window=None) -> np.ndarray:
     ok = valid_b & (den > 1e-12)
     sub[ok] = num[ok] / den[ok]
     out = terrain.z.copy()
-    gj, gi = grown
-    cj, ci = core
-    rj = slice(cj.start - (gj.start or 0), cj.stop - (gj.start or 0)) if cj.start is not None else slice(None)
-    ri = slice(ci.start - (gi.start or 0), ci.stop - (gi.start or 0)) if ci.start is not None else slice(None)
-    out[core] = sub[rj, ri]
+    (cj, ci), (gj, gi) = core, grown
+    out[core] = sub[cj.start - gj.start:cj.stop - gj.start, ci.start - gi.start:ci.stop - gi.start]
     return out
 
 
@@ -169,13 +167,22 @@ def to_smoothed_frame(position, velocity, raw, smooth, sign: float = 1.0):
     return pos, vel
 
 
+def points_window(terrain, x, y):
+    """The smallest window (map rectangle) within which :func:`window_holds` holds for points ``x, y``."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    return (float(x.min()) - terrain.dx, float(y.min()) - terrain.dy, float(x.max()) + terrain.dx,
+            float(y.max()) + terrain.dy)
+
+
 def to_dtm_frame(state: np.ndarray, terrain, sigma: float) -> np.ndarray:
     """A deck's end (or lost) state (``run/end_state.npy``, fields ``position`` and ``velocity``, map
-    frame) back on the DTM's ground: the inverse of the move of :func:`to_smoothed_frame`. A copy;
-    ``sigma`` 0 or None returns ``state`` itself."""
+    frame) back on the DTM's ground: the inverse of the move of :func:`to_smoothed_frame` (smoothed around
+    the points only: the same values there as the whole raster's). A copy; ``sigma`` 0 or None returns
+    ``state`` itself."""
     if not sigma or state is None or not len(state):
         return state
-    smooth = smoothed_terrain(terrain, sigma)
+    p = state["position"]
+    smooth = smoothed_terrain(terrain, sigma, points_window(terrain, p[:, 0], p[:, 1]))
     out = state.copy()
     out["position"], out["velocity"] = to_smoothed_frame(state["position"], state["velocity"], terrain, smooth, -1.0)
     return out
@@ -189,10 +196,9 @@ def summary(raw, smooth, sigma, node_x, node_y, points_xy, foot_xy=None) -> dict
             return None
         d = shift_at(raw, smooth, x, y)[0]
         return {"min": float(d.min()), "max": float(d.max()), "rms": float(np.sqrt(np.mean(d * d)))}
-    out = {"sigma": float(sigma), "kernel": f"Gaussian, truncated at {TRUNCATE:g} sigma, normalised over valid DTM nodes",
-           "change_at_nodes": stats(node_x, node_y),
-           "change_at_points": stats(points_xy[:, 0], points_xy[:, 1]) if len(points_xy) else None,
-           "change_at_barrier_foot": stats(*foot_xy) if foot_xy is not None else None,
-           "rule": "points keep their height above the ground (z + dZ) and their velocity its tangency (w + u.grad dZ); "
-                   "run/end_state.npy is in this frame (couple moves it back)"}
-    return out
+    return {"sigma": float(sigma), "kernel": f"Gaussian, truncated at {TRUNCATE:g} sigma, normalised over valid DTM nodes",
+            "change_at_nodes": stats(node_x, node_y),
+            "change_at_points": stats(points_xy[:, 0], points_xy[:, 1]) if len(points_xy) else None,
+            "change_at_barrier_foot": stats(*foot_xy) if foot_xy is not None else None,
+            "rule": "points keep their height above the ground (z + dZ) and their velocity its tangency (w + u.grad dZ); "
+                    "run/end_state.npy is in this frame (couple moves it back)"}

@@ -255,8 +255,7 @@ def plan_deck(parts, terrain, barrier, opts: DeckOptions, *, inputs: dict, ppath
     theta = _frame_angle(segs, opts, flow)
     xy_all = P["position"][:, :2]
     if bfp is not None:
-        xy_all = np.vstack([xy_all, np.asarray(bfp.exterior.coords if hasattr(bfp, "exterior") else
-                                               np.vstack([np.asarray(gm.exterior.coords) for gm in bfp.geoms]))[:, :2]])
+        xy_all = np.vstack([xy_all, _footprint_xy(bfp)])
     if opts.region is not None:
         r = opts.region
         xy_all = np.vstack([xy_all, [[r[0], r[1]], [r[2], r[3]]]])
@@ -461,11 +460,7 @@ def plan_deck(parts, terrain, barrier, opts: DeckOptions, *, inputs: dict, ppath
     ground_info["smoothing"] = None
     if opts.ground_smoothing:
         from . import ground_smoothing
-        foot = None
-        if bfp is not None:
-            rings = [np.asarray(g_.exterior.coords) for g_ in getattr(bfp, "geoms", [bfp])]
-            fxy = np.vstack(rings)
-            foot = (fxy[:, 0], fxy[:, 1])
+        foot = tuple(_footprint_xy(bfp).T) if bfp is not None else None
         ground_info["smoothing"] = ground_smoothing.summary(raw_terrain, terrain, opts.ground_smoothing, PX, PY,
                                                              P["position"][:, :2], foot)
 
@@ -529,6 +524,11 @@ def plan_deck(parts, terrain, barrier, opts: DeckOptions, *, inputs: dict, ppath
 
 
 # --- stages -------------------------------------------------------------------------------------------
+
+def _footprint_xy(fp) -> np.ndarray:
+    """The outer rings' vertices (n, 2) of a footprint polygon or multipolygon (map m)."""
+    return np.vstack([np.asarray(g.exterior.coords)[:, :2] for g in getattr(fp, "geoms", [fp])])
+
 
 def _smoothing_window(P, barrier, opts, terrain):
     """Map rectangle that holds every node the grid can have: the points, the barrier's footprint and
@@ -703,9 +703,7 @@ def _region(lp, segs, bfp, to_local, opts, margin, h, barrier, W):
         return lo, hi, exact
     lo, hi = lp.min(axis=0) - margin, lp.max(axis=0) + margin
     if bfp is not None:
-        geoms = list(getattr(bfp, "geoms", [bfp]))
-        ring = np.vstack([np.asarray(gm.exterior.coords)[:, :2] for gm in geoms])
-        bl = to_local(ring)
+        bl = to_local(_footprint_xy(bfp))
         lo = np.minimum(lo, bl.min(axis=0) - 2 * h)
         hi = np.maximum(hi, bl.max(axis=0) + 2 * h)
     return lo, hi, False

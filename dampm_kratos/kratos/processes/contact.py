@@ -315,10 +315,10 @@ class ContactProcess(KM.Process):
         self.update_depths(x)
 
     def _record_depths(self, s, m):
-        wet = s.depth_now[m > 0.0]
-        if len(wet):
-            self.depth_last = {"set": s.name, "nodes": int(len(wet)), "min": float(wet.min()),
-                               "median": float(np.median(wet)), "max": float(wet.max())}
+        under = s.depth_now[m > 0.0]       # the nodes carrying material
+        if len(under):
+            self.depth_last = {"set": s.name, "nodes": int(len(under)), "min": float(under.min()),
+                               "median": float(np.median(under)), "max": float(under.max())}
             self.depth_median_sum += self.depth_last["median"]
             self.depth_steps += 1
 
