@@ -6,7 +6,8 @@ Usage::
 
 The old commit is checked out into a temporary git worktree and run with ``PYTHONPATH`` pointing at it
 (from a neutral working directory, so that neither tree is found through the current directory); both
-trees' bytecode is compiled first. Each pair runs old, then new, as fresh processes with the same case and
+trees' bytecode is compiled first, and the old tree's kernels are built ahead of time into a folder of
+its own (``DAMPM_AOT_DIR``; this checkout's build must be current: ``python -m dampm_kratos.warmup``). Each pair runs old, then new, as fresh processes with the same case and
 overrides (no snapshots, no checkpoints in between); the report gives the medians of the wall and CPU
 (user + system) seconds and the median of the pairs' ratios new / old — on this shared machine single
 processes vary by up to a factor of 1.5, so only ratios of interleaved pairs are worth reading.
@@ -63,7 +64,12 @@ def main(argv=None):
                     "--set", "checkpoint.interval=0"]
             env_new = dict(os.environ)
             env_new.pop("PYTHONPATH", None)
-            env_old = dict(env_new, PYTHONPATH=str(old))
+            env_new.pop("DAMPM_AOT_DIR", None)
+            # the old tree's kernels built ahead of time too (into a folder of its own), as its bootstrap
+            # would: else it would run on numba's JIT and the comparison would not be of the trees alone
+            env_old = dict(env_new, PYTHONPATH=str(old), DAMPM_AOT_DIR=str(tmp / "aot_old"))
+            subprocess.run([str(PY), "-m", "dampm_kratos.warmup"], env=env_old, cwd=tmp, check=True,
+                           capture_output=True)
             _run(env_old, args, tmp)            # warm both numba caches and the page cache
             _run(env_new, args, tmp)
             pairs = []

@@ -76,6 +76,13 @@ def _kernels_the_tiny_case_skips():
     _lattice_columns(mask, 0.0, 2.0, 1.0, np.zeros((3, 3)), 0.0, 0.0, 1.0, 1.0, True, *out)
     _column_state(out[2], out[1], 1000.0, 1.0, columns.GRAVITY, np.empty(n), np.empty(n), np.empty((n, 3)),
                   np.empty(n, np.int64), 0, np.empty(n, np.int32), 0)
+    # the raster filters (a DTM's nodata fill, a release's extension, the curvature's smoothing), compiled
+    # in this process (numba is loaded): the tiny case's DTM has no nodata
+    from .kernels import filters
+    some = np.zeros((6, 5), bool)
+    some[2, 3] = True
+    filters.nearest_valid_index(some, (1.0, 2.0))
+    filters.gaussian_smooth(np.ones((6, 5)), (1.0, 1.5))
 
 
 def _writable_folder():

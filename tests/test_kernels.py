@@ -7,11 +7,17 @@ with dx != dy, strided coordinate views),
 """
 from __future__ import annotations
 
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from dampm_kratos.kernels import columns as kc
 from dampm_kratos.kernels import interp as ki
+
+ROOT = Path(__file__).resolve().parents[1]
 
 import numba  # noqa: E402,F401  (loaded: the dispatchers take the compiled kernels, kernels.interp.use_compiled)
 
@@ -277,6 +283,43 @@ def test_nearest_valid_index_is_exactly_nearest(k):
         vj, vi = np.nonzero(v)
         brute = np.sqrt(((J[..., None] - vj) * samp[0]) ** 2 + ((I[..., None] - vi) * samp[1]) ** 2).min(-1)
         np.testing.assert_array_equal(d, brute)
+
+
+@pytest.mark.parametrize("k", range(9))
+def test_compiled_nearest_valid_index_is_the_numpy_one_exactly(k, monkeypatch):
+    """filters_compiled.py: the same rows and columns as the numpy sweeps, ties included (the nodata fill
+    and the release's extension must not move with the process's kernels)."""
+    from dampm_kratos.kernels import filters, filters_compiled
+    v, samp = _masks()[k]
+    monkeypatch.setattr(filters, "_compiled", lambda: filters_compiled)
+    fast = filters.nearest_valid_index(v, samp)
+    monkeypatch.setattr(filters, "_compiled", lambda: None)
+    slow = filters.nearest_valid_index(v, samp)
+    for a, b in zip(fast, slow):
+        assert a.dtype == b.dtype == np.int64 and a.flags.c_contiguous
+        np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("shape,sigma", [((91, 47), (2.0, 2.0)), ((50, 7), (3.3, 0.4)), ((5, 40), (10.0, 1.5)),
+                                         ((30, 30), (0.0, 2.0)), ((3, 2), (5.0, 7.0))])
+def test_compiled_gaussian_smooth_is_the_numpy_one_bit_for_bit(shape, sigma, monkeypatch):
+    """Kernels wider than the grid too (the reflection repeats, as numpy.pad's 'symmetric' does)."""
+    from dampm_kratos.kernels import filters, filters_compiled
+    a = np.random.default_rng(sum(shape) + 1).normal(size=shape) * 100.0
+    monkeypatch.setattr(filters, "_compiled", lambda: filters_compiled)
+    fast = filters.gaussian_smooth(a, sigma)
+    monkeypatch.setattr(filters, "_compiled", lambda: None)
+    np.testing.assert_array_equal(fast, filters.gaussian_smooth(a, sigma))
+
+
+def test_the_filters_are_compiled_only_where_the_process_runs_compiled_kernels():
+    """``dampm particles`` (no numba, no ahead-of-time kernels loaded) keeps the numpy paths."""
+    code = ("import sys; from dampm_kratos.kernels import filters; import numpy as np; "
+            "assert filters._compiled() is None; filters.nearest_valid_index(np.eye(4, dtype=bool)); "
+            "assert 'numba' not in sys.modules; from dampm_kratos.kernels import mpm; "
+            "assert filters._compiled() is not None; print('ok')")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
 
 
 def test_nearest_valid_index_refuses_an_empty_grid():

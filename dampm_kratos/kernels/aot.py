@@ -5,9 +5,9 @@ machine) and sets up its typing and lowering registries on the first call (0.1-0
 small run's 1.5-3 s as a whole process (benchmarks/RESULTS.md, "Whole processes"). The same kernels
 compiled ahead of time into an extension module load in milliseconds and need no numba at run time.
 
-What: the kernels named in :data:`KERNELS` (the solver's step, the bilinear interpolation and the column
-state of Algorithm 1), each exported once per argument signature that the warm-up chain
-(:mod:`dampm_kratos.warmup`) called it with, with the same compiler flags as its ``numba.njit``
+What: the kernels named in :data:`KERNELS` (the solver's step, the bilinear interpolation, the column
+state of Algorithm 1, the raster filters of a run's start), each exported once per argument signature
+that the warm-up chain (:mod:`dampm_kratos.warmup`) called it with, with the same compiler flags as its ``numba.njit``
 (fastmath included) and for this machine's CPU and its features: the machine code is the JIT's, the
 results are the same bit for bit (tests/test_aot.py).
 
@@ -43,11 +43,12 @@ KERNELS = {
                      "split_plan", "split_apply"),
     "interp_compiled": ("_bilinear_numba",),
     "columns_compiled": ("_lattice_columns", "_column_state"),
+    "filters_compiled": ("smooth_axis", "nearest_along_rows", "lower_envelope"),
 }
 #: the sources whose text the machine code depends on (the kernels, what they inline, this file, and the
 #: builder in ../warmup.py, which sets the flags and the CPU features), relative to this folder
 SOURCES = ("mpm_compiled.py", "simd.py", "basal.py", "layout.py", "jit.py", "interp_compiled.py", "columns_compiled.py",
-           "aot.py", "../warmup.py")
+           "filters_compiled.py", "aot.py", "../warmup.py")
 EXTENSION = "_dampm_aot"
 SPEC = "_dampm_aot.json"
 _HERE = Path(__file__).resolve().parent

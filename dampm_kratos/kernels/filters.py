@@ -7,13 +7,26 @@ whose package import (scipy's array-API layer and ``numpy.f2py`` with it) cost ~
 values bit for bit (``mode='reflect'``, tested); :func:`nearest_valid_index` gives an exactly nearest node
 (the distances equal scipy's, tested), with its own tie rule where two valid nodes are equally near.
 
-Cost of the nearest index (this 2-core VM): avaAlr's 915 x 417 nodes 0.05-0.06 s (scipy 0.02 s after its
-0.23 s import); a 3000 x 3000 grid with a nodata border 0.75-1.5 s (scipy 0.36 s): numpy's per-column
-sweep costs more than scipy's C loop on large grids, where reading the DTM and the run dwarf both.
+Both have a compiled twin (``filters_compiled.py``, the same arithmetic in the same order: the same values
+bit for bit, tested), taken when the process runs compiled kernels already (:func:`.interp.use_compiled`:
+``dampm run``, the converter); ``dampm particles`` keeps the numpy paths rather than load numba for them.
+Cost of the nearest index (this 2-core VM): avaAlr's 915 x 417 nodes 0.05-0.06 s in numpy, ~5 ms compiled
+(scipy 0.02 s after its 0.23 s import); a 3000 x 3000 grid with a nodata border 0.75-1.5 s in numpy (scipy
+0.36 s).
 """
 from __future__ import annotations
 
 import numpy as np
+
+
+def _compiled():
+    """The compiled filters (:mod:`.filters_compiled`, through the ahead-of-time build where there is one),
+    or None where this process runs no compiled kernels (:func:`.interp.use_compiled`)."""
+    from .interp import use_compiled
+    if not use_compiled():
+        return None
+    from .aot import module
+    return module("filters_compiled")
 
 
 def gaussian_kernel(sigma: float, truncate: float) -> np.ndarray:
@@ -36,12 +49,16 @@ def gaussian_smooth(a: np.ndarray, sigma, truncate: float = 3.0) -> np.ndarray:
     mode='reflect', truncate=truncate)`` bit for bit (tests/test_kernels.py)."""
     out = np.array(a, dtype=np.float64, copy=True)
     sig = np.broadcast_to(np.asarray(sigma, dtype=np.float64), (out.ndim,))
+    fast = _compiled() if out.ndim == 2 else None
     for axis, s in enumerate(sig):
         if s <= 1e-15:
             continue
         w = gaussian_kernel(s, truncate)
         r = len(w) - 1
         if r == 0:
+            continue
+        if fast is not None:
+            out = fast.smooth_axis(out, np.ascontiguousarray(w, dtype=np.float64), axis, np.empty_like(out))
             continue
         n = out.shape[axis]
         moved = np.moveaxis(out, axis, 0)
@@ -148,10 +165,22 @@ def nearest_valid_index(valid: np.ndarray, sampling=(1.0, 1.0)):
     flip = valid.shape[0] < valid.shape[1]          # run the sequential sweep over the shorter axis
     if flip:
         valid, sy, sx = valid.T, sx, sy
-    near_row, g = _nearest_along_rows(valid)
+    fast = _compiled()
+    if fast is not None:
+        valid = np.ascontiguousarray(valid)
+        near_row = np.empty(valid.shape, np.int32)
+        g = np.empty(valid.shape)
+        fast.nearest_along_rows(valid, near_row, g)
+    else:
+        near_row, g = _nearest_along_rows(valid)
     F = (sy * g) ** 2                              # inf in the lines (columns) without a valid node
-    col = _lower_envelope(F, sx * sx)
-    row = np.take_along_axis(near_row, col, axis=1).astype(np.int64)
+    if fast is not None:
+        col = np.empty(valid.shape, np.int64)
+        row = np.empty(valid.shape, np.int64)
+        fast.lower_envelope(F, sx * sx, col, near_row, row)
+    else:
+        col = _lower_envelope(F, sx * sx)
+        row = np.take_along_axis(near_row, col, axis=1).astype(np.int64)
     if flip:
         return np.ascontiguousarray(col.T), np.ascontiguousarray(row.T)
     return row, col
