@@ -18,12 +18,13 @@ if [ ! -f "$stamp" ]; then
   # compile the numba kernels into their on-disk cache now, so that the first dampm command does not
   # (about 10-20 s once; README "First run")
   .venv/bin/python -m dampm_kratos.warmup
-  # the package's bytecode too: an editable install writes none, and where PYTHONDONTWRITEBYTECODE is set
-  # every command would compile its ~50 modules from source again (0.1 s per process)
-  .venv/bin/python -m compileall -q dampm_kratos
   rm -f .venv/.installed-*
   touch "$stamp"
 fi
+# the package's bytecode, at every bootstrap (only what changed is compiled, ~0.1 s): where
+# PYTHONDONTWRITEBYTECODE is set, a module edited or pulled since the last compile would be compiled from
+# source by every command again (11 stale modules cost each process 0.04 s)
+.venv/bin/python -m compileall -q dampm_kratos
 # the runout's kernels built ahead of time (README "First run"): after a pull that changed the kernels the
 # build no longer matches them (the JIT serves meanwhile); rebuilt once per state of the sources, and where it
 # cannot be built (no C compiler) the marker keeps later runs from trying again

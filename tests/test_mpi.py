@@ -287,6 +287,23 @@ def final(run_dir):
     return parts, info, rows
 
 
+def assert_same_peaks(a_dir, b_dir, *, what):
+    """The peak fields of two run folders' newest checkpoints agree: thickness, speed and pressure to
+    :data:`RTOL` of their largest value, the arrival time reached at the same nodes and at the same time
+    (each rank folds the peaks at the nodes it owns, reduced over the ranks when they are written)."""
+    pa = read_checkpoint(list_checkpoints(a_dir)[-1])[2]
+    pb = read_checkpoint(list_checkpoints(b_dir)[-1])[2]
+    for f in ("thickness", "speed", "pressure"):
+        x, y = np.asarray(pa[f]), np.asarray(pb[f])
+        assert x.max() > 0, f"{what}: no {f} peak"
+        err = float(np.abs(x - y).max()) / float(x.max())
+        assert err <= RTOL, f"{what}: peak {f} differs by {err:.2e} of its largest value"
+    xa, xb = np.asarray(pa["arrival"]), np.asarray(pb["arrival"])
+    reached = np.isfinite(xa)
+    assert reached.any() and np.array_equal(reached, np.isfinite(xb)), f"{what}: not the same nodes reached"
+    np.testing.assert_allclose(xa[reached], xb[reached], rtol=1e-12, err_msg=what)
+
+
 def assert_same_state(a_dir, b_dir, *, what):
     """The end states of two run folders agree (see the module docstring)."""
     a, ai, arows = final(a_dir)
@@ -326,6 +343,7 @@ def test_ranks_match_one_rank(runs, name, n):
     assert info["ranks"] == n and info["time"] == pytest.approx(T[name])
     assert info["step"] >= MIN_STEPS[name], "fewer steps than the test is meant to cover"
     assert_same_state(one, many, what=f"{name}: {n} ranks vs 1")
+    assert_same_peaks(one, many, what=f"{name}: {n} ranks vs 1")
 
 
 @pytest.mark.parametrize("name", ["plane", "bump"])
