@@ -15,7 +15,8 @@ of this shared machine; medians reported:
 4. a small case as AvaFrame users run it: avaAlr (``cases/alr_runout``) at 10⁴ particles to t = 20 s as a
    whole process with a warm cache; in process, the time per step at 10³, 3·10³ and 10⁴ particles (one
    solver per size in one process, their steps in rotated rounds: each size sees the same load), whose
-   intercept is the step's fixed cost;
+   intercept is the step's fixed cost, and at 10⁶ in the same rounds (the per-column throughput without a
+   fixed cost to speak of, against which the rate at 10⁴ is read);
    The small run is timed on the ahead-of-time kernels (``dampm_kratos.kernels.aot``, built by the
    warm-up) and, interleaved, on numba's JIT kernels (``DAMPM_AOT=0``);
 5. the first run's compile time: the same small ``dampm run`` with an empty numba cache
@@ -146,22 +147,29 @@ from dampm_kratos.dampm.rheology import Physics
 from dampm_kratos.dampm.run import _initial_particles
 from dampm_kratos.dampm.solver import Solver
 # one solver per size in this one process, warmed, then rounds of a few steps per size in turn (rotated), so
-# that every size sees the same load of this shared machine; per size the median of its rounds' step times
+# that every size sees the same load of this shared machine; per size the median of its rounds' step times.
+# The largest size (10^6) is the reference without a fixed cost worth the name: its rate is the machine's
+# per-column throughput, against which the small sizes' rates are read (its steps sweep the caches: a small
+# size's block starts after two untimed steps, as a run's steps follow each other with the caches warm)
 sizes = [int(v) for v in sys.argv[1:]]
 solvers = {}
 for n in sizes:
     case = RunCase.load("cases/alr_runout/case.toml", [f"particles.n={n}"])
     terrain, parts, _, rho = _initial_particles(case, 0)
     s = Solver(terrain, parts, Physics.from_case(case, rho))
-    for _ in range(50):
+    for _ in range(50 if n < 10 ** 5 else 5):
         s.advance()
     solvers[n] = s
-rounds, block = 40, 10
+rounds = 40
 times = {n: [] for n in sizes}
 counts = {n: [] for n in sizes}
 for r in range(rounds):
     for n in sizes[r % len(sizes):] + sizes[:r % len(sizes)]:
         s = solvers[n]
+        block = 10 if n < 10 ** 5 else 1
+        if n < 10 ** 5:                  # the caches refilled after the large size's step, untimed
+            s.advance()
+            s.advance()
         ps = 0
         t0 = time.perf_counter()
         for _ in range(block):
@@ -193,9 +201,10 @@ def bench_small(reps, tmp):
     for _ in range(reps):                   # interleaved pairs: the ahead-of-time kernels against the JIT's
         walls.append(wall(run)[0])
         jit_walls.append(wall(run, env=jit_env)[0])
-    steps = json.loads(wall([PY, "-c", STEPS, "1000", "3000", "10000"])[1])
-    xs = [v["particles"] for v in steps.values()]
-    ys = [v["step"] for v in steps.values()]
+    steps = json.loads(wall([PY, "-c", STEPS, "1000", "3000", "10000", "1000000"])[1])
+    small = [v for k, v in steps.items() if int(k) <= 10000]
+    xs = [v["particles"] for v in small]
+    ys = [v["step"] for v in small]
     # least squares step = a + b N: a is the fixed cost of a step
     mx, my = sum(xs) / len(xs), sum(ys) / len(ys)
     slope = sum((x - mx) * (y - my) for x, y in zip(xs, ys)) / sum((x - mx) ** 2 for x in xs)
@@ -268,6 +277,10 @@ def section(r) -> str:
                      f"**{q['fixed_cost'] * 1e3:.3f} ms** | ≤ 0.2 ms |")
         if rate:
             lines.append(f"| particle-steps/s at 10⁴ particles | **{rate:.3g}** | ≥ 1.5·10⁷ |")
+        big = q["steps"].get("1000000")
+        if rate and big:
+            lines.append(f"| the same process at 10⁶ particles (no fixed cost to speak of: the machine's per-column "
+                         f"throughput) | {big['rate']:.3g}; 10⁴ / 10⁶ **{rate / big['rate']:.2f}** | — |")
     c = r.get("compile")
     if c:
         if "aot_compile" in c:
