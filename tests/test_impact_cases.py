@@ -257,3 +257,32 @@ def test_lbarrier_full_run_keeps_the_mud_in_the_grid_and_on_its_side_of_the_barr
     assert r["points_crossing_barrier"] == 0
     assert r["ground_projection_max"] < 0.01
     assert r["mass_lost_fraction"] < 0.05
+
+
+def test_choice_study_table_refilters_each_run_at_the_fixed_windows(tmp_path):
+    """cases/choice_study.py table: the peak at a fixed window is the moving average's peak of the run's own
+    force record (a boxcar pulse: over a window shorter than the pulse its height, over a longer one its
+    height times pulse / window), and the change is against the first folder."""
+    sys.path.insert(0, str(ROOT / "cases"))
+    import choice_study
+    dirs = []
+    for name, height in (("a", 2e6), ("b", 3e6)):
+        d = tmp_path / name
+        (d / "deck" / "run").mkdir(parents=True)
+        (d / "figures").mkdir()
+        t = np.arange(1, 3001) * 1e-3
+        fx = np.where((t > 1.0) & (t <= 1.4), height, 0.0)
+        cols = ["time", "barrier_x", "barrier_y", "barrier_z"]
+        np.savetxt(d / "deck" / "run" / "force.csv", np.column_stack([t, fx, 0 * t, 0 * t]), delimiter=",",
+                   header=",".join(cols), comments="")
+        res = {"points": 10, "grid": {"cell": 6.0}, "wave_speed": 250.0, "filter_window": 0.2,
+               "peak_force": height, "mass_behind_fraction": 0.1, "runup_99": 20.0, "mass_lost_fraction": 0.01,
+               "points_crossing_barrier": 0, "segments": [{"peak_normal": height}]}
+        (d / "figures" / "results.json").write_text(json.dumps(res))
+        dirs.append(d)
+    assert choice_study.peak_at(dirs[0] / "deck", 0.2) == pytest.approx(2e6, rel=1e-9)
+    assert choice_study.peak_at(dirs[0] / "deck", 0.8) == pytest.approx(2e6 * 0.4 / 0.8, rel=1e-2)
+    text = choice_study.table(dirs, [0.2, 0.8])
+    lines = text.splitlines()
+    assert len(lines) == 4 and "at 0.8 s" in lines[0]
+    assert "| +50.0 % |" in lines[3] and "| 2.00 (0.2) | 2.00 | 1.00 |" in lines[2]
