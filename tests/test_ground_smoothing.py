@@ -170,8 +170,8 @@ def test_a_window_gives_the_whole_rasters_values_inside_it_and_the_dtm_outside()
     assert not gs.window_holds(t, win, [70.0, 112.0], [10.0, 28.0])
 
 
-def test_the_deck_smooths_only_where_its_grid_reaches_and_gets_the_same_ground(monkeypatch):
-    parts, terrain, wall, _ = _bumpy_block(dtm_size=(120, 12))
+def _record_windows(monkeypatch):
+    """Record the ``window`` of every ``smoothed_terrain`` call (the list returned); the calls still run."""
     windows = []
     real = gs.smoothed_terrain
 
@@ -179,6 +179,13 @@ def test_the_deck_smooths_only_where_its_grid_reaches_and_gets_the_same_ground(m
         windows.append(window)
         return real(t, sigma, window)
     monkeypatch.setattr(gs, "smoothed_terrain", spy)
+    return windows
+
+
+def test_the_deck_smooths_only_where_its_grid_reaches_and_gets_the_same_ground(monkeypatch):
+    parts, terrain, wall, _ = _bumpy_block(dtm_size=(120, 12))
+    real = gs.smoothed_terrain
+    windows = _record_windows(monkeypatch)
     sm = _plan(parts, terrain, wall, ground_smoothing=1.0)
     assert len(windows) == 1 and windows[0] is not None          # one windowed smoothing, no fallback
     x0, _, x1, _ = terrain.footprint
@@ -198,13 +205,7 @@ def test_a_grid_beyond_the_window_falls_back_to_the_whole_raster(monkeypatch):
     ref = _plan(parts, terrain, wall, ground_smoothing=1.0)
     p = parts["position"]
     monkeypatch.setattr(plan_mod, "_smoothing_window", lambda P, b, o, t: gs.points_window(t, p[:, 0], p[:, 1]))
-    windows = []
-    real = gs.smoothed_terrain
-
-    def spy(t, sigma, window=None):
-        windows.append(window)
-        return real(t, sigma, window)
-    monkeypatch.setattr(gs, "smoothed_terrain", spy)
+    windows = _record_windows(monkeypatch)
     sm = _plan(parts, terrain, wall, ground_smoothing=1.0)
     assert len(windows) == 2 and windows[0] is not None and windows[1] is None
     assert np.array_equal(sm.grid.zb, ref.grid.zb)
