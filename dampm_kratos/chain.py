@@ -50,6 +50,7 @@ def deck_options(k):
                        barrier_contact=k.barrier_contact,
                        barrier_friction=k.barrier_friction, material_model=k.material_model,
                        internal_friction=deg(k.internal_friction), cohesion=k.cohesion,
+                       compaction_pressure=k.compaction_pressure, compacted_density=k.compacted_density,
                        bulk_viscosity=k.bulk_viscosity, smagorinsky=k.smagorinsky, filter_window=k.filter_window,
                        end_time=k.end_time, time_step=k.time_step, cfl=k.cfl, output_interval=k.output_interval,
                        gravity=k.gravity, wave_speed=k.wave_speed,

@@ -25,7 +25,7 @@ def test_granular_stress_corotates_with_a_rigid_spin():
     dt = T / n
     s, J = s0.copy(), np.ones(1)
     for _ in range(n):
-        J, s, yielded, s_store = M.drucker_prager_update(s, J, _spin(omega), dt, bulk=1e7, shear=5e6, A=A, B=B)
+        J, s, yielded, s_store, _ = M.drucker_prager_update(s, J, _spin(omega), dt, bulk=1e7, shear=5e6, A=A, B=B)
         s = s_store
         assert not yielded.any()
     a = omega * T
@@ -36,7 +36,7 @@ def test_granular_stress_corotates_with_a_rigid_spin():
     # first order in dt: halving the step halves the error
     s, J = s0.copy(), np.ones(1)
     for _ in range(2 * n):
-        J, _, _, s = M.drucker_prager_update(s, J, _spin(omega), dt / 2, bulk=1e7, shear=5e6, A=A, B=B)
+        J, _, _, s, _ = M.drucker_prager_update(s, J, _spin(omega), dt / 2, bulk=1e7, shear=5e6, A=A, B=B)
     err2 = np.abs(s - exact).max() / np.abs(s0).max()
     assert 1.6 < err / err2 < 2.4, (err, err2)
     # invariants are kept: the trace and the norm do not change under a spin
@@ -49,10 +49,10 @@ def test_granular_elastic_moduli():
     G, K, dt = 5e6, 1e7, 1e-4
     L = np.zeros((1, 3, 3))
     L[0, 0, 1] = L[0, 1, 0] = 0.01                       # D_xy = 0.01 1/s, no spin
-    _, _, _, s = M.drucker_prager_update(np.zeros((1, 6)), np.ones(1), L, dt, bulk=K, shear=G, A=A, B=B)
+    _, _, _, s, _ = M.drucker_prager_update(np.zeros((1, 6)), np.ones(1), L, dt, bulk=K, shear=G, A=A, B=B)
     assert math.isclose(s[0, 3], 2 * G * 0.01 * dt, rel_tol=1e-12) and np.abs(s[0, :3]).max() < 1e-9
     L = -0.01 * np.eye(3)[None]                          # isotropic compression
-    _, _, _, s = M.drucker_prager_update(np.zeros((1, 6)), np.ones(1), L, dt, bulk=K, shear=G, A=A, B=B)
+    _, _, _, s, _ = M.drucker_prager_update(np.zeros((1, 6)), np.ones(1), L, dt, bulk=K, shear=G, A=A, B=B)
     np.testing.assert_allclose(s[0, :3], -3 * 0.01 * K * dt, rtol=1e-12)
 
 
@@ -65,7 +65,7 @@ def test_granular_yield_returns_onto_the_drucker_prager_cone(phi_deg):
     s0 = np.array([[-p, -p, -p, 0.0, 0.0, 0.0]])
     L = np.zeros((1, 3, 3))
     L[0, 0, 2] = L[0, 2, 0] = 1.0
-    _, _, yielded, s = M.drucker_prager_update(s0, np.ones(1), L, 1e-2, bulk=1e8, shear=5e7, A=A, B=B)
+    _, _, yielded, s, _ = M.drucker_prager_update(s0, np.ones(1), L, 1e-2, bulk=1e8, shear=5e7, A=A, B=B)
     assert yielded.all()
     I1c = -s[0, :3].sum()
     dev = M.from_voigt(s)[0] + (I1c / 3) * np.eye(3)

@@ -102,6 +102,8 @@ class KratosSection(Section):
     material_model: str = key("dampm", doc="the deck's rate-form material models or KRATOS's constitutive laws (--material-model)", kind="str", choices=MATERIAL_MODELS)
     internal_friction: float | None = key(None, doc="granular internal friction angle (--internal-friction; default atan mu)", dim="angle", lo=0.0, lo_open=True, hi=1.5707963267948966)
     cohesion: float = key(0.0, doc="cohesion of granular material (--cohesion)", dim="pressure", lo=0.0)
+    compaction_pressure: float | None = key(None, doc="granular compaction cap: mean pressure at which the material starts to compact (--compaction-pressure; with compacted_density)", dim="pressure", lo=0.0, lo_open=True)
+    compacted_density: float | None = key(None, doc="granular compaction cap: the density it compacts towards (--compacted-density; with compaction_pressure)", dim="density", lo=0.0, lo_open=True)
     bulk_viscosity: float = key(0.5, doc="artificial bulk viscosity of the material models, damps acoustic ringing (--bulk-viscosity; 0 none)", lo=0.0)
     smagorinsky: float = key(0.15, doc="Smagorinsky constant of the fluids' subgrid eddy viscosity (--smagorinsky; 0 none)", lo=0.0)
     law: str | None = key(None, doc="a constitutive law of the installed KRATOS for every material (--law)", kind="str")
@@ -236,6 +238,11 @@ class ChainCase:
             raise InputError("the case holds no stage", file=file, field="time",
                              fix="add [terrain], [release], [particles] (dampm particles), [time] for a runout, "
                                  "[convert] and [kratos] for the 3D phase")
+        if self.couple is not None and self.kratos is not None and self.kratos.compacted_density is not None:
+            raise InputError("the granular compaction cap is not carried across a coupled run's decks yet (each "
+                             "rebuilt deck would start uncompacted)", file=file, field="kratos.compacted_density",
+                             fix="drop kratos.compaction_pressure and kratos.compacted_density from a case with "
+                                 "[couple], or run the 3D phase once (dampm chain without [couple])")
         if self.convert is not None and self.run is None and self.particles is None and self.convert.source is None:
             raise InputError("[convert] has no columns to convert: the case has no runout and no particles",
                              file=file, field="convert.source",

@@ -124,6 +124,7 @@ def cmd_kratos_deck(a) -> int:
                        barrier_contact=a.barrier_contact, barrier_friction=a.barrier_friction,
                        material_model=a.material_model, internal_friction=a.internal_friction,
                        bulk_viscosity=a.bulk_viscosity, smagorinsky=a.smagorinsky, cohesion=a.cohesion,
+                       compaction_pressure=a.compaction_pressure, compacted_density=a.compacted_density,
                        filter_window=a.filter_window,
                        end_time=a.end_time, time_step=a.time_step, cfl=a.cfl, output_interval=a.output_interval,
                        gravity=a.gravity, wave_speed=a.wave_speed,
@@ -219,6 +220,11 @@ def add_subcommands(sub, formatter):
                    help="the deck's rate-form material models (default) or KRATOS's constitutive laws")
     g.add_argument("--internal-friction", type=float, metavar="DEG", help="granular internal friction (default atan mu)")
     g.add_argument("--cohesion", type=float, default=0.0, metavar="PA", help="cohesion of granular material (0)")
+    g.add_argument("--compaction-pressure", type=float, metavar="PA",
+                   help="granular compaction cap: the mean pressure at which the material starts to compact "
+                        "(with --compacted-density; e.g. 20000 for avalanche snow)")
+    g.add_argument("--compacted-density", type=float, metavar="KG_M3",
+                   help="granular compaction cap: the density it compacts towards (e.g. 450 for avalanche snow)")
     g.add_argument("--bulk-viscosity", type=float, default=0.5, metavar="CQ",
                    help="artificial bulk viscosity of the material models: damps acoustic ringing (0.5; 0 none)")
     g.add_argument("--smagorinsky", type=float, default=0.15, metavar="CS",

@@ -118,6 +118,12 @@ class DeckOptions:
         Internal friction angle of granular material (default: atan μ of the rheology).
     cohesion : float, Pa
         Cohesion of granular material (default 0).
+    compaction_pressure : float, Pa, optional
+        With ``compacted_density``: the compaction cap of the granular material (deck material model
+        ``drucker_prager``): the mean pressure ``p_c0`` at which the material starts to compact.
+    compacted_density : float, kg/m3, optional
+        The density the granular material compacts towards (the cap rises without bound there;
+        ``p_c(ρ) = p_c0 (ρ_max − ρ_0) / (ρ_max − ρ)``, ρ_0 the points' density). Both unset: no cap.
     bulk_viscosity : float
         Linear artificial bulk viscosity ``c_q`` of the deck material models (default 0.5): damps the
         acoustic ringing of the weakly compressible material (``q = −c_q ρ c Δ tr D`` in compression).
@@ -178,6 +184,8 @@ class DeckOptions:
     material_model: str = "dampm"
     internal_friction: float | None = None
     cohesion: float = 0.0
+    compaction_pressure: float | None = None
+    compacted_density: float | None = None
     bulk_viscosity: float = 0.5
     smagorinsky: float = 0.15
     end_time: float = 5.0
@@ -249,6 +257,19 @@ class DeckOptions:
                              field="--internal-friction")
         if not (isinstance(self.cohesion, (int, float)) and 0 <= self.cohesion < 1e12):
             raise InputError(f"cohesion must be >= 0 Pa, got {self.cohesion!r}", field="--cohesion")
+        if (self.compaction_pressure is None) != (self.compacted_density is None):
+            given, missing = (("--compaction-pressure", "--compacted-density") if self.compacted_density is None
+                              else ("--compacted-density", "--compaction-pressure"))
+            raise InputError(f"the compaction cap needs both {given} and {missing}", field=missing,
+                             fix=f"give {missing} too (e.g. --compaction-pressure 20000 --compacted-density 450 "
+                                 "for dry avalanche snow of 200 kg/m3), or neither (no cap)")
+        if self.compaction_pressure is not None:
+            if not (math.isfinite(self.compaction_pressure) and self.compaction_pressure > 0):
+                raise InputError(f"compaction pressure must be > 0 Pa, got {self.compaction_pressure!r}",
+                                 field="--compaction-pressure")
+            if not (math.isfinite(self.compacted_density) and self.compacted_density > 0):
+                raise InputError(f"compacted density must be > 0 kg/m3, got {self.compacted_density!r}",
+                                 field="--compacted-density")
         for name, hi in (("bulk_viscosity", 5.0), ("smagorinsky", 1.0)):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0 <= v <= hi):

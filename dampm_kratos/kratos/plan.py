@@ -1129,6 +1129,35 @@ def _rheology(parts, opts, W):
     return {"model": "water", **given}, "default (no rheology recorded with the points)"
 
 
+
+def compaction_cap(cfg: dict, rho: float, opts, stress, name: str) -> dict:
+    """The compaction cap of a granular part (``--compaction-pressure``, ``--compacted-density``), checked.
+
+    Refused: a part whose material model is not granular (the cap is a Drucker-Prager option), a compacted
+    density not above the part's density, and a compaction pressure at or below the largest mean pressure
+    the points start with (their overburden): the flow would compact under its own weight at the first step.
+    """
+    if cfg["model"] != "drucker_prager":
+        raise InputError(f"the compaction cap is a granular material's (coulomb, voellmy rheology); {name} is "
+                         f"{cfg['model']}", field="--compacted-density",
+                         fix="drop --compaction-pressure and --compacted-density, or give the part a granular rheology")
+    if not opts.compacted_density > rho:
+        raise InputError(f"compacted density {opts.compacted_density:g} kg/m3 is not above the density of {name} "
+                         f"({rho:.6g} kg/m3)", field="--compacted-density",
+                         fix=f"give the density the material compacts to, above {rho:.6g} kg/m3")
+    if stress is not None and len(stress):
+        p0 = float(np.max(-(stress[:, 0] + stress[:, 1] + stress[:, 2]) / 3.0))
+        if p0 >= opts.compaction_pressure:
+            raise InputError(f"compaction pressure {opts.compaction_pressure:g} Pa is not above the largest mean "
+                             f"pressure of {name}'s points at the start ({p0:.4g} Pa, their overburden): the flow "
+                             "would compact under its own weight at the first step", field="--compaction-pressure",
+                             fix=f"set it above {p0:.4g} Pa (the pressure at which the flowing material starts to "
+                                 "compact in an impact)")
+    cfg["notes"].append(f"compaction cap: starts at {opts.compaction_pressure:.4g} Pa, towards "
+                        f"{opts.compacted_density:.4g} kg/m3 (p_c = p_c0 (rho_max - rho_0) / (rho_max - rho))")
+    return {"pressure": float(opts.compaction_pressure), "density_ref": float(rho),
+            "density_max": float(opts.compacted_density)}
+
 def _materials(ukeys, part, P, rheo, opts, c_default, W):
     """Body parts with their law (and the deck material model unless KRATOS laws are asked for)."""
     from .generations import get as get_generation
@@ -1136,6 +1165,10 @@ def _materials(ukeys, part, P, rheo, opts, c_default, W):
                             check_generation_law, check_material, dampm_material, default_material, wave_speed)
     gen = get_generation(opts.kratos)
     own = not opts.uses_kratos_laws
+    if opts.compacted_density is not None and not own:
+        raise InputError("the compaction cap is a deck material model's (drucker_prager); KRATOS's own laws are "
+                         "chosen here (--law / --materials / --material-model kratos)", field="--compacted-density",
+                         fix="drop --compaction-pressure and --compacted-density, or use --material-model dampm")
     part_info, models, c_max = [], ({} if own else None), 0.0
     for k, key in enumerate(ukeys):
         sel = part == k
@@ -1155,6 +1188,8 @@ def _materials(ukeys, part, P, rheo, opts, c_default, W):
             cfg["part"] = k
             cfg["density"] = rho
             cfg["bulk_viscosity"] = float(opts.bulk_viscosity)
+            if opts.compacted_density is not None:
+                cfg["compaction"] = compaction_cap(cfg, rho, opts, P["stress"][sel] if "stress" in P else None, name)
             if cfg["model"] == "fluid":
                 cfg["smagorinsky"] = float(opts.smagorinsky)
             models[k] = cfg

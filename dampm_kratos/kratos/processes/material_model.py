@@ -74,6 +74,7 @@ class MaterialModelProcess(KM.Process):
         s0 = self.grid.stress_to_local(state["stress"]) if "stress" in state.dtype.names else np.zeros((n, 6))
         self.sigma = np.zeros((n, 6))
         self.J = np.ones(n)
+        self.rho_p = np.full(n, np.nan)      # plastic density of a granular point with a compaction cap [kg/m3]
         for k, rows in self.groups.items():
             c = self.models[k]
             if c["model"] in ("fluid", "viscoplastic"):
@@ -83,6 +84,12 @@ class MaterialModelProcess(KM.Process):
                 self.sigma[rows] = s0[rows]
                 p0 = np.maximum(-(s0[rows, 0] + s0[rows, 1] + s0[rows, 2]) / 3.0, 0.0)
                 self.J[rows] = 1.0 / (1.0 + p0 / c["bulk"])
+                if c.get("compaction"):
+                    # plastic density ρ_ref / J_p, J_p from the state (1: uncompacted; a rebuilt deck's points
+                    # carry the compaction of the deck before)
+                    Jp = (np.asarray(state["compaction"], np.float64)[rows] if "compaction" in state.dtype.names
+                          else np.ones(len(rows)))
+                    self.rho_p[rows] = c["compaction"]["density_ref"] / Jp
             else:
                 raise RuntimeError(f"dampm: unknown material model {c['model']!r} in {self.p['materials_file']}")
         self.tracker = PointTracker(self.mp)
@@ -133,8 +140,12 @@ class MaterialModelProcess(KM.Process):
                                                    consistency=c["consistency"], exponent=c["exponent"],
                                                    eta_max=c["eta_max"], **visc)
             else:
-                Jk, sk, _, stored = m3.drucker_prager_update(sig[sel], J[sel], L[sel], dt, bulk=c["bulk"],
-                                                             shear=c["shear"], A=c["A"], B=c["B"], **visc)
+                cap = c.get("compaction")
+                Jk, sk, _, stored, rho_p = m3.drucker_prager_update(
+                    sig[sel], J[sel], L[sel], dt, bulk=c["bulk"], shear=c["shear"], A=c["A"], B=c["B"],
+                    compaction=cap, density_plastic=self.rho_p[rows][sel] if cap else None, **visc)
+                if cap:
+                    self.rho_p[rows[sel]] = rho_p
             J[sel] = Jk
             sig[sel] = sk
             if model == "drucker_prager":

@@ -158,6 +158,19 @@ def bulk_viscous_pressure(tr, *, density, wave_speed, size, coefficient):
     return -coefficient * density * wave_speed * size * np.minimum(tr, 0.0)
 
 
+#: ``c₀²`` of the quadratic shock viscosity (von Neumann & Richtmyer 1950; Wilkins 1980: ``c₀`` 1.5-2)
+SHOCK_VISCOSITY = 2.25
+
+
+def shock_viscous_pressure(tr, *, density, size, coefficient=SHOCK_VISCOSITY):
+    """Quadratic artificial viscosity ``q = c₀² ρ (Δ tr D)²`` where the material is compressed, zero
+    elsewhere [Pa]: it spreads a compaction shock over a few cells and dissipates there the energy that
+    the shock's jump conditions take from the flow (a rate-independent cap alone cannot: the collapse of
+    one cell after another would be a chain of elastic collisions)."""
+    c = np.minimum(tr, 0.0) * size
+    return coefficient * density * c * c
+
+
 def viscoplastic_update(J, L, dt, *, bulk, tau_y, consistency, exponent=1.0, eta_max, density=1000.0,
                         size=None, wave_speed=0.0, bulk_viscosity=0.0):
     """Herschel–Bulkley fluid (Bingham for ``exponent = 1``), bi-viscous regularisation.
@@ -199,9 +212,68 @@ def drucker_prager_constants(phi: float, cohesion: float = 0.0):
     return 3.0 * cohesion / r, t / r
 
 
+def compaction_pressure(density_plastic, *, pressure, density_ref, density_max):
+    """Mean pressure at which a granular material of plastic density ``ρ_p`` compacts further [Pa].
+
+    ``p_c(ρ_p) = p_c0 (ρ_max − ρ_ref) / (ρ_max − ρ_p)``: ``p_c0`` (``pressure``) at the material's
+    uncompacted density ``ρ_ref``, rising without bound as ``ρ_p`` approaches the compacted density
+    ``ρ_max`` (a locking material with a finite onset). ``inf`` at and beyond ``ρ_max``.
+    """
+    rho = np.asarray(density_plastic, float)
+    with np.errstate(divide="ignore"):
+        return np.where(rho < density_max, pressure * (density_max - density_ref) / (density_max - rho), np.inf)
+
+
+def compaction_return(p_trial, density_plastic, bulk, *, pressure, density_ref, density_max, iterations=64):
+    """Return onto the compaction cap ``p ≤ p_c(ρ_p)`` (:func:`compaction_pressure`).
+
+    A trial mean pressure above the cap is the elastic image of a volumetric strain that is partly
+    plastic: the plastic part ``δ = −Δ ln J_p ≥ 0`` solves ``p_trial − K δ = p_c(ρ_p e^δ)`` (the left side
+    falls, the right side rises with ``δ``: one root, found by bisection on ``[0, min(p_trial / K,
+    ln(ρ_max / ρ_p))]``, to round-off after 64 halvings). Below the cap nothing changes.
+
+    Parameters
+    ----------
+    p_trial : ndarray (n,), Pa
+        Mean pressure of the elastic trial stress (compression positive).
+    density_plastic : ndarray (n,), kg/m3
+        Plastic density ``ρ_p`` before the step.
+    bulk : float, Pa
+        Elastic bulk modulus ``K``.
+
+    Returns
+    -------
+    p : ndarray (n,), Pa
+        Mean pressure after the return.
+    density_plastic : ndarray (n,), kg/m3
+        Plastic density after the return.
+    capped : ndarray of bool (n,)
+        The points that compacted in this step.
+    """
+    p_trial = np.asarray(p_trial, float)
+    rho = np.asarray(density_plastic, float)
+    kw = {"pressure": pressure, "density_ref": density_ref, "density_max": density_max}
+    capped = p_trial > compaction_pressure(rho, **kw)
+    p, rho_out = p_trial.copy(), rho.copy()
+    if not capped.any():
+        return p, rho_out, capped
+    pt, r = p_trial[capped], rho[capped]
+    lo = np.zeros(len(pt))
+    hi = np.minimum(pt / bulk, np.log(density_max / r))
+    for _ in range(iterations):
+        mid = 0.5 * (lo + hi)
+        above = pt - bulk * mid > compaction_pressure(r * np.exp(mid), **kw)
+        lo = np.where(above, mid, lo)
+        hi = np.where(above, hi, mid)
+    p[capped] = pt - bulk * hi          # hi: the side of the root where the pressure is at or below the cap
+    rho_out[capped] = r * np.exp(hi)
+    return p, rho_out, capped
+
+
 def drucker_prager_update(sig, J, L, dt, *, bulk, shear, A, B, density=1000.0, size=None, wave_speed=0.0,
-                          bulk_viscosity=0.0):
-    """Hypoelastic–plastic granular material (Jaumann rate, non-dilatant Drucker–Prager).
+                          bulk_viscosity=0.0, compaction=None, density_plastic=None):
+    """Hypoelastic–plastic granular material (Jaumann rate, non-dilatant Drucker–Prager), with an
+    optional compaction cap.
 
     Parameters
     ----------
@@ -212,10 +284,27 @@ def drucker_prager_update(sig, J, L, dt, *, bulk, shear, A, B, density=1000.0, s
         Elastic bulk and shear moduli.
     A, B : float
         Yield constants (:func:`drucker_prager_constants`).
+    compaction : dict, optional
+        ``{"pressure": p_c0 [Pa], "density_ref": ρ_ref, "density_max": ρ_max [kg/m3]}``: the mean pressure
+        is capped by :func:`compaction_pressure` of the point's plastic density (:func:`compaction_return`),
+        so the volumetric strain of a compression beyond the cap is permanent (dissipated, not given
+        back as the elastic cone alone would at any stiffness). The artificial bulk viscosity acts only on
+        the points below the cap (its pressure scales with the elastic wave speed; a compacting point's
+        compression is plastic, not acoustic). ``None``: no cap (the volumetric response is elastic).
+    density_plastic : ndarray (n,), kg/m3
+        Plastic density of each point before the step (``ρ_ref`` at the start); needed with ``compaction``.
 
     Returns
     -------
-    J : ndarray (n,), sigma : ndarray (n, 6), Pa, yielded : ndarray of bool (n,)
+    J : ndarray (n,)
+    sigma : ndarray (n, 6), Pa
+        Stress of the step (with the bulk-viscous pressure).
+    yielded : ndarray of bool (n,)
+        On the cone (or at its apex) or on the cap.
+    stored : ndarray (n, 6), Pa
+        The state stress (without the bulk-viscous pressure, a rate term).
+    density_plastic : ndarray (n,) or None
+        The plastic density after the step (``None`` without ``compaction``).
     """
     _, tr, Dd, W = _rate_parts(L)
     J = update_volume_ratio(J, tr, dt)
@@ -227,26 +316,36 @@ def drucker_prager_update(sig, J, L, dt, *, bulk, shear, A, B, density=1000.0, s
     for c in range(3):
         S[:, c, c] += bulk * dt * tr
     I1c = -(S[:, 0, 0] + S[:, 1, 1] + S[:, 2, 2])
-    s = S.copy()
+    s = S.copy()                   # the trial deviator
     for c in range(3):
         s[:, c, c] += I1c / 3.0
+    capped = np.zeros(len(I1c), bool)
+    if compaction is not None:     # the mean pressure first onto the cap, then the deviator onto the cone
+        if density_plastic is None:
+            raise ValueError("drucker_prager_update: compaction needs density_plastic")
+        p_cap, density_plastic, capped = compaction_return(I1c / 3.0, density_plastic, bulk, **compaction)
+        I1c = 3.0 * p_cap
     tau = np.sqrt(0.5 * np.einsum("pij,pij->p", s, s))
     limit = A + B * I1c
     apex = limit <= 0.0
-    yielded = (tau > limit) | apex
+    yielded = (tau > limit) | apex | capped
     with np.errstate(divide="ignore", invalid="ignore"):
-        scale = np.where(yielded & ~apex, limit / tau, 1.0)
+        scale = np.where((tau > limit) & ~apex, limit / tau, 1.0)
     S = s * scale[:, None, None]
     S[apex] = 0.0
     p = np.where(apex, -A / (3.0 * B) if B > 0 else 0.0, I1c / 3.0)  # mean pressure, compression positive
     for c in range(3):
         S[:, c, c] -= p
     q = bulk_viscous_pressure(tr, density=density, wave_speed=wave_speed, size=size, coefficient=bulk_viscosity)
+    if compaction is not None and size is not None:
+        # a compacting point: the quadratic (von Neumann-Richtmyer) shock viscosity, whose pressure does not
+        # scale with the elastic wave speed, in place of the linear one
+        q = np.where(capped, shock_viscous_pressure(tr, density=density, size=size), q)
     sig_out = to_voigt(S)          # the stored stress excludes the viscous pressure (a rate term)
     out = sig_out.copy()
     if np.ndim(q):
         out[:, :3] -= q[:, None]
-    return J, out, yielded, sig_out
+    return J, out, yielded, sig_out, density_plastic
 
 
 def wave_speed(bulk: float, shear: float, density: float) -> float:
