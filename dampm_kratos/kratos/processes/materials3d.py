@@ -22,7 +22,9 @@ Models (``σ`` in Voigt order xx, yy, zz, xy, yz, xz, compression negative, Pa):
 - :func:`drucker_prager_update` — cohesionless (or cohesive) granular material: hypoelastic with the
   Jaumann rate, Drucker–Prager yield ``sqrt(J2) ≤ A + B I1c`` (``I1c = −tr σ``) matched to Mohr–Coulomb
   in plane strain (``B = tan φ / sqrt(9 + 12 tan² φ)``, ``A = 3 c / sqrt(9 + 12 tan² φ)``),
-  non-dilatant (radial return in the deviatoric plane), tension cut off at the apex.
+  non-dilatant (radial return in the deviatoric plane), tension cut off at the apex; optionally with a
+  compaction cap on the mean pressure (:func:`compaction_return`: permanent compaction towards a
+  compacted density, so that an impact's compression is dissipated instead of given back).
 """
 from __future__ import annotations
 

@@ -4,7 +4,7 @@
   KRATOS right after the start-up (after :mod:`.set_material_point_state`).
 - ``run/points/points_<step>.vtu`` every ``output_interval`` seconds and at the end, with ``points.pvd``
   (the series with its times, for ParaView). Map coordinates; point data: id, velocity, speed,
-  displacement (from the start), mass, volume, stress (xx, yy, zz, xy, yz, xz), material.
+  displacement (from the start), mass, volume, density (mass / volume), stress (xx, yy, zz, xy, yz, xz), material.
 - Points that leave the grid are deleted by KRATOS at the start of the next step; this process books
   their ids, mass and where they were last seen (``top``, ``side`` or ``bottom`` of the grid).
 - A point *crosses the barrier* when it is found inside a solid barrier cell (an element whose 8
@@ -204,6 +204,7 @@ class PointOutputProcess(KM.Process):
         vel = self.grid.vector_to_map(vel)
         data = {"id": self.state["id"][rows].astype(np.float64), "velocity": vel, "speed": np.linalg.norm(vel, axis=1),
                 "displacement": disp, "mass": mass, "volume": vol,
+                "density": np.divide(mass, vol, out=np.zeros(n), where=vol > 0),
                 "stress": stress if stress is not None else np.zeros((n, 6)),
                 "material": self.state["material"][rows].astype(np.float64)}
         name = f"points_{step:07d}.vtu"
