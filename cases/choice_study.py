@@ -13,7 +13,7 @@ there with one override (``dampm chain CASE --out DIR --stages kratos --set krat
 case's ``figures.py`` into DIR/figures (its results.json). ``table`` prints, for each folder, the
 filtered peak force at the run's own window and at the fixed ``--windows`` (the default window is three
 acoustic periods of the run's own wave speed, so a wave-speed change changes it too), its change against
-the first folder, and the overtopping, run-up (99 % of the band's mass), losses, barrier crossings and
+the first folder, the impulse (the force's magnitude integrated over the run), and the overtopping, run-up (99 % of the band's mass), losses, barrier crossings and
 the segments' normal peaks, as a Markdown table.
 """
 from __future__ import annotations
@@ -57,10 +57,17 @@ def peak_at(deck: Path, window: float) -> float:
     return float(summarize_series(d["time"], F, window)["peak"])
 
 
+def impulse(deck: Path) -> float:
+    """The barrier force's magnitude integrated over the run [N s] (trapezoids on force.csv)."""
+    d = np.genfromtxt(deck / "run" / "force.csv", delimiter=",", names=True)
+    F = np.linalg.norm(np.column_stack([d["barrier_x"], d["barrier_y"], d["barrier_z"]]), axis=1)
+    return float(np.sum(0.5 * (F[1:] + F[:-1]) * np.diff(d["time"])))
+
+
 def table(dirs: list[Path], windows: list[float]) -> str:
     rows, first = [], None
     head = (["folder", "points", "cell m", "c m/s", "peak MN (own window s)"] + [f"at {w:g} s" for w in windows]
-            + ["Δ own", "behind the dam", "run-up 99 % m", "lost", "crossing", "segments' normal peaks MN"])
+            + ["Δ own", "impulse MN s", "behind the dam", "run-up 99 % m", "lost", "crossing", "segments' normal peaks MN"])
     for d in dirs:
         r = json.loads((d / "figures" / "results.json").read_text())
         at = [peak_at(d / "deck", w) for w in windows]
@@ -69,7 +76,8 @@ def table(dirs: list[Path], windows: list[float]) -> str:
         segs = "/".join(f"{s['peak_normal'] / 1e6:.2f}" for s in r["segments"] if s.get("peak_normal") is not None)
         rows.append([d.name, str(r["points"]), f"{r['grid']['cell']:g}", f"{r['wave_speed']:g}",
                      f"{r['peak_force'] / 1e6:.2f} ({r['filter_window']:.3g})"] + [f"{a / 1e6:.2f}" for a in at]
-                    + [f"{100 * (r['peak_force'] / first - 1):+.1f} %", f"{100 * r['mass_behind_fraction']:.1f} %",
+                    + [f"{100 * (r['peak_force'] / first - 1):+.1f} %", f"{impulse(d / 'deck') / 1e6:.2f}",
+                       f"{100 * r['mass_behind_fraction']:.1f} %",
                        f"{r['runup_99']:.1f}", f"{100 * r['mass_lost_fraction']:.2f} %",
                        str(r["points_crossing_barrier"]), segs])
     out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]

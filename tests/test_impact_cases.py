@@ -286,3 +286,4 @@ def test_choice_study_table_refilters_each_run_at_the_fixed_windows(tmp_path):
     lines = text.splitlines()
     assert len(lines) == 4 and "at 0.8 s" in lines[0]
     assert "| +50.0 % |" in lines[3] and "| 2.00 (0.2) | 2.00 | 1.00 |" in lines[2]
+    assert "| +0.0 % | 0.80 |" in lines[2] and "| +50.0 % | 1.20 |" in lines[3]      # impulses: 2 / 3 MN x 0.4 s
