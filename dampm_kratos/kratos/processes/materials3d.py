@@ -273,7 +273,7 @@ def compaction_return(p_trial, density_plastic, bulk, *, pressure, density_ref, 
 
 
 def drucker_prager_update(sig, J, L, dt, *, bulk, shear, A, B, density=1000.0, size=None, wave_speed=0.0,
-                          bulk_viscosity=0.0, compaction=None, density_plastic=None):
+                          bulk_viscosity=0.0, compaction=None, density_plastic=None, shock_viscosity=None):
     """Hypoelastic–plastic granular material (Jaumann rate, non-dilatant Drucker–Prager), with an
     optional compaction cap.
 
@@ -295,6 +295,8 @@ def drucker_prager_update(sig, J, L, dt, *, bulk, shear, A, B, density=1000.0, s
         compression is plastic, not acoustic). ``None``: no cap (the volumetric response is elastic).
     density_plastic : ndarray (n,), kg/m3
         Plastic density of each point before the step (``ρ_ref`` at the start); needed with ``compaction``.
+    shock_viscosity : float, optional
+        ``c₀²`` of the compacting points' shock viscosity (default :data:`SHOCK_VISCOSITY`).
 
     Returns
     -------
@@ -342,7 +344,8 @@ def drucker_prager_update(sig, J, L, dt, *, bulk, shear, A, B, density=1000.0, s
     if compaction is not None and size is not None:
         # a compacting point: the quadratic (von Neumann-Richtmyer) shock viscosity, whose pressure does not
         # scale with the elastic wave speed, in place of the linear one
-        q = np.where(capped, shock_viscous_pressure(tr, density=density, size=size), q)
+        c0 = SHOCK_VISCOSITY if shock_viscosity is None else shock_viscosity
+        q = np.where(capped, shock_viscous_pressure(tr, density=density, size=size, coefficient=c0), q)
     sig_out = to_voigt(S)          # the stored stress excludes the viscous pressure (a rate term)
     out = sig_out.copy()
     if np.ndim(q):
