@@ -199,14 +199,30 @@ def test_deck_refuses_a_cap_that_cannot_hold(tmp_path, rheology, changes, field,
     assert e.value.field == field and words in str(e.value), str(e.value)
 
 
-def test_a_coupled_case_refuses_the_cap():
-    from dampm_kratos.config.chain import ChainCase
-    from dampm_kratos.errors import InputError
-    root = __import__("pathlib").Path(__file__).resolve().parents[1]
-    with pytest.raises(InputError) as e:
-        ChainCase.load(root / "cases/couple_passthrough/couple.toml",
-                       ["kratos.compaction_pressure=20 kPa", "kratos.compacted_density=450"])
-    assert e.value.field == "kratos.compacted_density"
+def test_compaction_is_optional_in_points_files_and_carried_by_the_end_state(tmp_path):
+    """POINTS3D's compaction is optional: a points file written before it reads as zeros (uncompacted), one
+    with it as stored; a KRATOS end state's compaction goes into the next deck's points (coupled runs)."""
+    import h5py
+    from dampm_kratos.couple.exchange import points_from_end_state
+    from dampm_kratos.io.h5group import read_group, write_group
+    from dampm_kratos.kratos.processes.point_output import END_STATE_DTYPE
+    parts, _, _ = _granular_block()
+    parts["compaction"][:] = np.linspace(0.0, 0.7, len(parts))
+    with h5py.File(tmp_path / "a.h5", "w") as h:
+        write_group(h, parts)
+    with h5py.File(tmp_path / "a.h5", "r") as h:
+        np.testing.assert_array_equal(read_group(h["particles"], "points3d")["compaction"], parts["compaction"])
+    with h5py.File(tmp_path / "a.h5", "a") as h:
+        del h["particles/compaction"]                     # as written before the field existed
+    with h5py.File(tmp_path / "a.h5", "r") as h:
+        old = read_group(h["particles"], "points3d")
+    assert (old["compaction"] == 0).all() and np.array_equal(old["mass"], parts["mass"])
+    end = np.zeros(len(parts), END_STATE_DTYPE)
+    for f in ("id", "position", "velocity", "mass", "volume", "material"):
+        end[f] = parts[f]
+    end["compaction"] = parts["compaction"]
+    nxt = points_from_end_state(end, parts)
+    np.testing.assert_array_equal(nxt["compaction"], parts["compaction"])
 
 
 @pytest.mark.slow
@@ -232,3 +248,22 @@ def test_a_granular_block_compacts_against_the_wall_in_kratos(tmp_path):
     assert rho.max() > 300.0, rho.max()              # compacted at the wall
     assert rho.max() < 450.0 * 1.05, rho.max()       # the cap's density, and the elastic part
     assert np.median(rho) < 260.0                    # the rest of the block much less
+    # a deck rebuilt from the end state (as a coupled run does) goes on from the compacted state: its
+    # points start with the compaction and the volume it took, not at the flow's density
+    from dampm_kratos.couple.exchange import points_from_end_state
+    assert end["compaction"].max() > math.log(300.0 / 200.0) - 0.05
+    nxt = points_from_end_state(end, parts)
+    write_deck(nxt, terrain, wall, tmp_path / "deck2",
+               DeckOptions(cell=0.5, rheology={"model": "coulomb", "mu": 0.3}, internal_friction=30.0,
+                           compaction_pressure=5e3, compacted_density=450.0, end_time=0.02,
+                           grid_height=3.0, margin=2.0, output_interval=0.02))
+    state = np.load(tmp_path / "deck2" / "state" / "points.npy")
+    order = np.argsort(end["id"])
+    np.testing.assert_array_equal(state["compaction"], end["compaction"][order][np.searchsorted(end["id"][order], state["id"])])
+    run_deck(tmp_path / "deck2", plot=False)
+    end2 = np.load(tmp_path / "deck2" / "run" / "end_state.npy")
+    k1 = np.argsort(end["id"])[np.searchsorted(np.sort(end["id"]), end2["id"])]
+    rho1, rho2 = rho[k1], end2["mass"] / end2["volume_current"]
+    dense = rho1 > 300.0
+    assert dense.any() and (rho2[dense] > 0.95 * rho1[dense]).all(), (rho1[dense].min(), rho2[dense].min())
+    assert (end2["compaction"] >= end["compaction"][k1] - 1e-12).all()      # compaction is permanent

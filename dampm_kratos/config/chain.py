@@ -238,11 +238,6 @@ class ChainCase:
             raise InputError("the case holds no stage", file=file, field="time",
                              fix="add [terrain], [release], [particles] (dampm particles), [time] for a runout, "
                                  "[convert] and [kratos] for the 3D phase")
-        if self.couple is not None and self.kratos is not None and self.kratos.compacted_density is not None:
-            raise InputError("the granular compaction cap is not carried across a coupled run's decks yet (each "
-                             "rebuilt deck would start uncompacted)", file=file, field="kratos.compacted_density",
-                             fix="drop kratos.compaction_pressure and kratos.compacted_density from a case with "
-                                 "[couple], or run the 3D phase once (dampm chain without [couple])")
         if self.convert is not None and self.run is None and self.particles is None and self.convert.source is None:
             raise InputError("[convert] has no columns to convert: the case has no runout and no particles",
                              file=file, field="convert.source",

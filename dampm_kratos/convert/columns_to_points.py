@@ -15,7 +15,7 @@ volume ``V_p`` and velocity ``u_p``, and a vertical spacing ``r``:
   following the terrain, ``w = u · ∇Z`` (``'terrain'``); ``profile = 'uniform'`` (default) or
   ``'bagnold'``: ``u(ζ) ∝ 1 − (1 − ζ)^{3/2}`` over the normalised height ζ, scaled so that the discrete
   points carry exactly the column's momentum;
-- acceleration: zero (columns do not carry one);
+- acceleration: zero (columns do not carry one); compaction: zero (uncompacted);
 - stress, geostatic: ``σ_zz = −ρ g (Z_p + h_p − z_i)`` (the overburden above the point),
   ``σ_xx = σ_yy = K0 σ_zz``, shears zero; ``ρ = m_p / V_p``.
 """
@@ -238,6 +238,7 @@ def convert_columns(cols: ParticleSet, terrain, opts: ConvertOptions, *, id0: in
     arrays["id"] = ids
     acc = o.get("acceleration", np.zeros((k, 3)))
     arrays["acceleration"] = acc
+    arrays["compaction"] = o.get("compaction", np.zeros(k))      # a new point is uncompacted
     mat = o.get("material", np.empty(k, np.int32))
     if n:
         mat[:] = np.repeat(cols["material"], counts)

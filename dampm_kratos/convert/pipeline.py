@@ -159,7 +159,7 @@ def run_convert(inp, output, opts: ConvertOptions, *, region=None, drop_nonfinit
     if attrs.get("config_hash"):
         out_attrs["source_config_hash"] = attrs["config_hash"]
     mats = np.unique(sub["material"]) if len(sub) else np.zeros(1, np.int32)
-    uniform = {"acceleration": 0.0}
+    uniform = {"acceleration": 0.0, "compaction": 0.0}
     if len(mats) == 1:
         uniform["material"] = int(mats[0])
     from ..errors import OutputError
@@ -183,7 +183,7 @@ def run_convert(inp, output, opts: ConvertOptions, *, region=None, drop_nonfinit
     blocks = block_bounds(ccounts, len(ccounts) + int(ccounts.sum()) if keep else BLOCK_POINTS)
     bsizes = [int(ccounts[blocks[q]:blocks[q + 1]].sum()) for q in range(len(blocks) - 1)]
     cap = max(bsizes, default=0)
-    buffers = {f.name: np.zeros((cap,) + f.shape, f.dtype) if f.name == "acceleration" else
+    buffers = {f.name: np.zeros((cap,) + f.shape, f.dtype) if f.name in uniform else
                np.empty((cap,) + f.shape, f.dtype) for f in POINTS3D}
     parts = {k: [] for k in ("m", "v", "px", "py", "pz", "e_m", "e_mv")}
     t_conv = t_checks = 0.0

@@ -119,6 +119,8 @@ def points_from_end_state(end: np.ndarray, before: ParticleSet) -> ParticleSet:
            "stress": np.asarray(end["state_stress" if "state_stress" in end.dtype.names else "stress"], np.float64),
            "material": np.asarray(end["material"], np.int32),
            "column": col}
+    if "compaction" in end.dtype.names:      # a granular point's compaction goes on in the next deck
+        arr["compaction"] = np.asarray(end["compaction"], np.float64)
     pts = ParticleSet(POINTS3D, arr, dict(before.attrs))
     order = np.argsort(pts["id"], kind="stable")
     return ParticleSet(POINTS3D, {k: a[order] for k, a in pts.items()}, pts.attrs)

@@ -175,6 +175,8 @@ def read_group(g, kind: str, fields=None, path=None) -> ParticleSet:
     old_names = {new: old for old, new in schema.renamed}
     for name in names:
         stored = name if name in g or name not in old_names else old_names[name]   # written before the rename
+        if stored not in g and schema[name].optional:
+            continue                    # a file from before the field: zeros (ParticleSet fills them)
         if stored not in g:
             raise InputError(f"dataset '{g.name}/{name}' is missing", file=path, field=name,
                              fix="the file is incomplete or from another tool; regenerate it")

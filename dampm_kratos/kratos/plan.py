@@ -480,7 +480,7 @@ def plan_deck(parts, terrain, barrier, opts: DeckOptions, *, inputs: dict, ppath
 
     points = {"id": P["id"], "position": P["position"], "velocity": P["velocity"], "mass": P["mass"],
               "volume": P["volume"], "material": P["material"], "size": P["size"], "part": part,
-              "stress": P["stress"]}
+              "stress": P["stress"], "compaction": P["compaction"]}
     time_ = {"end_time": opts.end_time, "time_step": dt, "stable_time_step": dt_stable, "cfl": opts.cfl,
              "wave_speed": c_max, "reference_speed": v_ref, "output_interval": out_int,
              "check_every": check_every, "steps": steps}
@@ -558,6 +558,7 @@ def _sorted_points(parts) -> dict:
     names = [f.name for f in parts.schema]
     P["stress"] = np.array(parts["stress"][order]) if "stress" in names else np.zeros((len(P["id"]), 6))
     P["column"] = np.array(parts["column"][order]) if "column" in names else np.full(len(P["id"]), -1, np.int64)
+    P["compaction"] = np.array(parts["compaction"][order]) if "compaction" in names else np.zeros(len(P["id"]))
     P["size"] = np.cbrt(P["volume"])
     return P
 
@@ -1130,13 +1131,15 @@ def _rheology(parts, opts, W):
 
 
 
-def compaction_cap(cfg: dict, rho: float, opts, stress, name: str) -> dict:
+def compaction_cap(cfg: dict, rho: float, opts, stress, compaction, name: str) -> dict:
     """The compaction cap of a granular part (``--compaction-pressure``, ``--compacted-density``), checked.
 
     Refused: a part whose material model is not granular (the cap is a Drucker-Prager option), a compacted
-    density not above the part's density, and a compaction pressure at or below the largest mean pressure
-    the points start with (their overburden): the flow would compact under its own weight at the first step.
+    density not above the part's density, and a point that starts above its cap (an uncompacted point's
+    cap is the compaction pressure: a pressure at or below the overburden would compact the flow under its
+    own weight at the first step; a point of a rebuilt deck, already compacted, has the cap of its density).
     """
+    from .processes.materials3d import compaction_pressure
     if cfg["model"] != "drucker_prager":
         raise InputError(f"the compaction cap is a granular material's (coulomb, voellmy rheology); {name} is "
                          f"{cfg['model']}", field="--compacted-density",
@@ -1145,14 +1148,25 @@ def compaction_cap(cfg: dict, rho: float, opts, stress, name: str) -> dict:
         raise InputError(f"compacted density {opts.compacted_density:g} kg/m3 is not above the density of {name} "
                          f"({rho:.6g} kg/m3)", field="--compacted-density",
                          fix=f"give the density the material compacts to, above {rho:.6g} kg/m3")
-    if stress is not None and len(stress):
-        p0 = float(np.max(-(stress[:, 0] + stress[:, 1] + stress[:, 2]) / 3.0))
-        if p0 >= opts.compaction_pressure:
+    if len(stress):
+        p0 = -(stress[:, 0] + stress[:, 1] + stress[:, 2]) / 3.0
+        cap = compaction_pressure(rho * np.exp(compaction), pressure=opts.compaction_pressure, density_ref=rho,
+                                  density_max=opts.compacted_density)
+        over = p0 >= cap * (1.0 + 1e-9)
+        fresh = compaction == 0
+        if (over & fresh).any():
+            top = float(p0[fresh].max())
             raise InputError(f"compaction pressure {opts.compaction_pressure:g} Pa is not above the largest mean "
-                             f"pressure of {name}'s points at the start ({p0:.4g} Pa, their overburden): the flow "
+                             f"pressure of {name}'s points at the start ({top:.4g} Pa, their overburden): the flow "
                              "would compact under its own weight at the first step", field="--compaction-pressure",
-                             fix=f"set it above {p0:.4g} Pa (the pressure at which the flowing material starts to "
+                             fix=f"set it above {top:.4g} Pa (the pressure at which the flowing material starts to "
                                  "compact in an impact)")
+        if over.any():
+            k = int(np.flatnonzero(over)[0])
+            raise InputError(f"{int(over.sum())} compacted points of {name} start above the cap of their density "
+                             f"(first: {p0[k]:.4g} Pa against {cap[k]:.4g} Pa)", field="--compacted-density",
+                             fix="the points were compacted under another cap: give the deck the same "
+                                 "compaction_pressure and compacted_density")
     cfg["notes"].append(f"compaction cap: starts at {opts.compaction_pressure:.4g} Pa, towards "
                         f"{opts.compacted_density:.4g} kg/m3 (p_c = p_c0 (rho_max - rho_0) / (rho_max - rho))")
     return {"pressure": float(opts.compaction_pressure), "density_ref": float(rho),
@@ -1189,7 +1203,7 @@ def _materials(ukeys, part, P, rheo, opts, c_default, W):
             cfg["density"] = rho
             cfg["bulk_viscosity"] = float(opts.bulk_viscosity)
             if opts.compacted_density is not None:
-                cfg["compaction"] = compaction_cap(cfg, rho, opts, P["stress"][sel] if "stress" in P else None, name)
+                cfg["compaction"] = compaction_cap(cfg, rho, opts, P["stress"][sel], P["compaction"][sel], name)
             if cfg["model"] == "fluid":
                 cfg["smagorinsky"] = float(opts.smagorinsky)
             models[k] = cfg

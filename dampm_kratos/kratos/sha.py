@@ -16,9 +16,13 @@ def sha256_file(path) -> str:
 
 
 def sha256_arrays(parts) -> str:
+    """sha256 over the fields of a particle set; an optional field that holds only its neutral zeros is
+    left out, so that a set's hash does not change when the schema gains such a field."""
     h = hashlib.sha256()
     for f in parts.schema:
         a = np.ascontiguousarray(parts[f.name])
+        if f.optional and not a.any():
+            continue
         h.update(f.name.encode())
         h.update(a.tobytes())
     return h.hexdigest()

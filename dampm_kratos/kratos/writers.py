@@ -24,9 +24,10 @@ DECK_VERSION = 2
 #: the package name of the processes' copy inside a deck (its folder, on MainKratos.py's sys.path)
 PROCESSES_PACKAGE = "dampm_processes"
 #: per-point state the processes read (128 bytes a point): id, position and velocity (map frame),
-#: mass, volume, material, body part, start stress (map frame, Pa: the converter's geostatic stress)
+#: mass, volume, material, body part, start stress (map frame, Pa: the converter's geostatic stress), and
+#: the compaction ln(rho_p / rho_0) of a granular point under a compaction cap (0: none; 136 bytes a point)
 STATE_DTYPE = np.dtype([("id", "i8"), ("position", "f8", 3), ("velocity", "f8", 3), ("mass", "f8"), ("volume", "f8"),
-                        ("material", "i4"), ("part", "i4"), ("stress", "f8", 6)])
+                        ("material", "i4"), ("part", "i4"), ("stress", "f8", 6), ("compaction", "f8")])
 #: files every deck has (the manifest lists these and whatever else the plan writes under state/)
 DECK_FILES = ("ProjectParameters.json", "materials.json", "body.mdpa", "grid.mdpa", "state/points.npy",
               "state/grid.json", "state/grid_ground.npy", "barrier.vtu", "barrier_solid.vtu", "barrier.geojson",
@@ -88,6 +89,7 @@ def write_plan(plan: DeckPlan, out_dir, *, say=None, lap=None) -> dict:
     state["mass"], state["volume"] = Pt["mass"], Pt["volume"]
     state["material"], state["part"] = Pt["material"], Pt["part"]
     state["stress"] = Pt["stress"]
+    state["compaction"] = Pt["compaction"]
     hashes["state/points.npy"] = _save_npy(out_dir / "state" / "points.npy", state)
     del state
     hashes["state/grid_ground.npy"] = _save_npy(out_dir / "state" / "grid_ground.npy", grid.zb)

@@ -22,6 +22,9 @@ class Field:
         Component names; an empty tuple for a scalar.
     unit : str
     doc : str
+    optional : bool
+        A field added after files of its schema were written: a file without it reads as zeros (the
+        field's documented neutral value), a file with it as stored.
     """
 
     name: str
@@ -29,6 +32,7 @@ class Field:
     components: tuple = ()
     unit: str = ""
     doc: str = ""
+    optional: bool = False
 
     @property
     def shape(self) -> tuple:
@@ -102,6 +106,9 @@ POINTS3D = Schema("points3d", (
     Field("stress", "float64", ("xx", "yy", "zz", "xy", "yz", "xz"), "Pa", "Cauchy stress (compression negative)"),
     Field("material", "int32", (), "", "material id"),
     Field("column", "int64", (), "", "id of the column the point came from"),
+    Field("compaction", "float64", (), "", "permanent volumetric compaction ln(rho_p / rho_0) of a granular point "
+          "under a compaction cap (kratos.compacted_density; 0: uncompacted), carried from one KRATOS deck to the next",
+          optional=True),
 ), "fully 3D material points")
 
 SCHEMAS = {s.kind: s for s in (COLUMNS, POINTS3D)}

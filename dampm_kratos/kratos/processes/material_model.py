@@ -85,11 +85,12 @@ class MaterialModelProcess(KM.Process):
                 p0 = np.maximum(-(s0[rows, 0] + s0[rows, 1] + s0[rows, 2]) / 3.0, 0.0)
                 self.J[rows] = 1.0 / (1.0 + p0 / c["bulk"])
                 if c.get("compaction"):
-                    # plastic density ρ_ref / J_p, J_p from the state (1: uncompacted; a rebuilt deck's points
-                    # carry the compaction of the deck before)
-                    Jp = (np.asarray(state["compaction"], np.float64)[rows] if "compaction" in state.dtype.names
-                          else np.ones(len(rows)))
-                    self.rho_p[rows] = c["compaction"]["density_ref"] / Jp
+                    # plastic density ρ_0 e^ε from the state's compaction ε = ln(ρ_p/ρ_0) (0: uncompacted; a
+                    # rebuilt deck's points carry the deck before's), and the volume it took: J = e^-ε J_e
+                    eps = (np.asarray(state["compaction"], np.float64)[rows] if "compaction" in state.dtype.names
+                           else np.zeros(len(rows)))
+                    self.rho_p[rows] = c["compaction"]["density_ref"] * np.exp(eps)
+                    self.J[rows] = np.minimum(self.J[rows] * np.exp(-eps), 1.0)
             else:
                 raise RuntimeError(f"dampm: unknown material model {c['model']!r} in {self.p['materials_file']}")
         self.tracker = PointTracker(self.mp)
@@ -188,6 +189,17 @@ class MaterialModelProcess(KM.Process):
                 sel = part == k
                 out[sel] = m3.fluid_state_stress(self.J[rows][sel], c["bulk"])
         return self.grid.stress_to_map(out)
+
+    def compaction(self, rows) -> np.ndarray:
+        """Permanent compaction ``ln(ρ_p / ρ_0)`` of the points ``rows`` (0 without a compaction cap)."""
+        rows = np.asarray(rows)
+        out = np.zeros(len(rows))
+        part = self.part[rows]
+        for k, c in self.models.items():
+            if c.get("compaction"):
+                sel = part == k
+                out[sel] = np.log(self.rho_p[rows][sel] / c["compaction"]["density_ref"])
+        return out
 
     def volume(self, rows) -> np.ndarray:
         """Current volume of the points ``rows`` [m3]."""

@@ -41,7 +41,7 @@ from .common import KM, MPM, PointTracker, gauss, load_grid, params_dict, write_
 #: state without its rate terms — a fluid's elastic pressure of its volume ratio, a granular point's stored stress)
 END_STATE_DTYPE = np.dtype([("id", "i8"), ("position", "f8", 3), ("velocity", "f8", 3), ("mass", "f8"),
                             ("volume", "f8"), ("volume_current", "f8"), ("stress", "f8", 6), ("material", "i4"),
-                            ("state_stress", "f8", 6)])
+                            ("state_stress", "f8", 6), ("compaction", "f8")])
 
 
 def Factory(settings, model):
@@ -236,6 +236,8 @@ class PointOutputProcess(KM.Process):
         end["volume_current"] = vol
         end["stress"] = stress
         end["state_stress"] = state_stress
+        if mat is not None:
+            end["compaction"] = mat.compaction(rows)
         end["material"] = self.state["material"][rows]
         path = Path(self.p["summary_file"]).parent / "end_state.npy"
         path.parent.mkdir(parents=True, exist_ok=True)
