@@ -238,9 +238,9 @@ def test_full_run_results_meet_the_cases_goals(name):
         assert all(s["peak_normal"] > 0 for s in r["segments"])
 
 
-@pytest.mark.xfail(strict=True, reason="kot_dam's full run of 2026-12-25 (README, 'Honest doubts'): one point of 6989 "
-                   "was found inside the dam's cells (id 4656 reaching the dam's toe at 2.2 s in the run on the ground's "
-                   "'contact' rule, id 3699 on the 'wet' rule; 0 in the run before the splits' reach was limited)")
+@pytest.mark.xfail(strict=True, reason="kot_dam's full run of 2026-12-25 (README, 'Honest doubts'): 4 points of 6989 "
+                   "were found inside the dam's cells with the compaction cap (1 without it, on the ground's 'wet' "
+                   "rule; 1 on the 'contact' rule; 0 in the run before the splits' reach was limited)")
 def test_kot_dam_full_run_keeps_every_point_out_of_the_dam():
     """No 3D point inside the barrier's cells at any check (the contact holds)."""
     assert _results("kot_dam")["points_crossing_barrier"] == 0
