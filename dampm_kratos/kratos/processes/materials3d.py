@@ -226,13 +226,16 @@ def compaction_pressure(density_plastic, *, pressure, density_ref, density_max):
         return np.where(rho < density_max, pressure * (density_max - density_ref) / (density_max - rho), np.inf)
 
 
-def compaction_return(p_trial, density_plastic, bulk, *, pressure, density_ref, density_max, iterations=64):
+def compaction_return(p_trial, density_plastic, bulk, *, pressure, density_ref, density_max, iterations=60):
     """Return onto the compaction cap ``p ≤ p_c(ρ_p)`` (:func:`compaction_pressure`).
 
     A trial mean pressure above the cap is the elastic image of a volumetric strain that is partly
-    plastic: the plastic part ``δ = −Δ ln J_p ≥ 0`` solves ``p_trial − K δ = p_c(ρ_p e^δ)`` (the left side
-    falls, the right side rises with ``δ``: one root, found by bisection on ``[0, min(p_trial / K,
-    ln(ρ_max / ρ_p))]``, to round-off after 64 halvings). Below the cap nothing changes.
+    plastic: the plastic part ``δ = −Δ ln J_p ≥ 0`` solves ``g(δ) = p_trial − K δ − p_c(ρ_p e^δ) = 0``.
+    ``g`` falls and is concave in ``δ`` (``p_c`` is convex), so Newton's iterates from the right of the
+    root stay right of it and fall onto it quadratically: the first from ``δ = 0`` lands right of the
+    root (the tangent lies above ``g``), capped at ``p_trial / K`` (where ``g = −p_c < 0``); the iteration
+    stops when no point's ``δ`` moves by more than 1e-15 of it (typically 4-6 steps, at most
+    ``iterations``). The pressure returned is at or below the cap. Below the cap nothing changes.
 
     Parameters
     ----------
@@ -254,21 +257,33 @@ def compaction_return(p_trial, density_plastic, bulk, *, pressure, density_ref, 
     """
     p_trial = np.asarray(p_trial, float)
     rho = np.asarray(density_plastic, float)
-    kw = {"pressure": pressure, "density_ref": density_ref, "density_max": density_max}
-    capped = p_trial > compaction_pressure(rho, **kw)
+    a = pressure * (density_max - density_ref)
+    with np.errstate(divide="ignore"):
+        capped = p_trial * (density_max - rho) > a      # p_trial > p_c(rho), and every rho >= rho_max
     p, rho_out = p_trial.copy(), rho.copy()
     if not capped.any():
         return p, rho_out, capped
     pt, r = p_trial[capped], rho[capped]
-    lo = np.zeros(len(pt))
-    hi = np.minimum(pt / bulk, np.log(density_max / r))
+    if (r >= density_max).any():
+        raise ValueError("compaction_return: a point at or beyond the compacted density is above its cap")
+
+    def g_and_slope(d):
+        rd = r * np.exp(d)
+        gap = density_max - rd
+        return pt - bulk * d - a / gap, -bulk - a * rd / (gap * gap)
+    d_hi = pt / bulk
+    g0, s0 = g_and_slope(np.zeros(len(pt)))
+    d = np.minimum(-g0 / s0, d_hi)
+    gap_lock = np.log(density_max / r)            # p_c is infinite there: stay short of it
+    d = np.minimum(d, gap_lock * (1.0 - 1e-12))
     for _ in range(iterations):
-        mid = 0.5 * (lo + hi)
-        above = pt - bulk * mid > compaction_pressure(r * np.exp(mid), **kw)
-        lo = np.where(above, mid, lo)
-        hi = np.where(above, hi, mid)
-    p[capped] = pt - bulk * hi          # hi: the side of the root where the pressure is at or below the cap
-    rho_out[capped] = r * np.exp(hi)
+        g, s_ = g_and_slope(d)
+        step = g / s_                             # g <= 0, s_ < 0: step >= 0, d falls onto the root
+        d = d - step
+        if not (np.abs(step) > 1e-15 * d).any():
+            break
+    p[capped] = pt - bulk * d
+    rho_out[capped] = r * np.exp(d)
     return p, rho_out, capped
 
 
