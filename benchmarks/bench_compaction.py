@@ -27,11 +27,11 @@ CAP = {"pressure": 2e4, "density_ref": 200.0, "density_max": 450.0}
 def _inputs(n, share, rng):
     """Points under a compression whose trial pressure exceeds the cap for ``share`` of them."""
     K, G = 7.7e6, 3.6e6                                  # 200 kg/m3 at c = 250 m/s, nu 0.3
-    p0 = np.where(rng.random(n) < share, 3e4, 5e3)      # above / below the 20 kPa onset
+    p0 = np.where(rng.random(n) < share, 3e4, 2e3)      # above / well below the 20 kPa onset
     sig = np.zeros((n, 6))
     sig[:, :3] = -p0[:, None]
-    L = rng.normal(0.0, 0.5, (n, 3, 3))
-    L[:, 0, 0] -= 2.0                                    # compressing
+    L = rng.normal(0.0, 0.2, (n, 3, 3))
+    L[:, 0, 0] -= 1.0                                    # compressing: + ~5 kPa in the step
     return sig, np.ones(n), L, K, G
 
 
@@ -69,7 +69,9 @@ def main(argv=None) -> int:
             tp.append(t_plain)
             tc.append(t_cap)
             ratios.append(t_cap / t_plain)
-        rows.append((share, np.median(tp), np.median(tc), np.median(ratios), np.percentile(ratios, 25),
+        tr = L[:, 0, 0] + L[:, 1, 1] + L[:, 2, 2]
+        _, _, on = M.compaction_return(-(sig[:, 0] + sig[:, 1] + sig[:, 2]) / 3.0 - K * dt * tr, rho, K, **CAP)
+        rows.append((on.mean(), np.median(tp), np.median(tc), np.median(ratios), np.percentile(ratios, 25),
                      np.percentile(ratios, 75)))
     print(f"| points on the cap | without the cap ms | with ms | with / without (median [IQR]) |  ({a.points} points, {a.rounds} rounds)")
     print("|---:|---:|---:|---|")
