@@ -3,6 +3,7 @@ the cap, the dissipation of a compression cycle, and a column of granular materi
 wall, against the shock solution of a compacting material — which holds at any wave speed (the elastic
 cone alone gives the wall a load that changes with the wave speed: the reason the cap exists)."""
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -161,7 +162,7 @@ def test_cap_keys_reach_the_deck_options_and_half_a_cap_is_refused():
     from dampm_kratos.chain import deck_options
     from dampm_kratos.config.chain import ChainCase
     from dampm_kratos.errors import InputError
-    root = __import__("pathlib").Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[1]
     case = ChainCase.load(root / "cases/sliding_wall/case.toml",
                           ["kratos.compaction_pressure=20 kPa", "kratos.compacted_density=0.45 t/m3"])
     opts = deck_options(case.kratos)

@@ -1130,7 +1130,6 @@ def _rheology(parts, opts, W):
     return {"model": "water", **given}, "default (no rheology recorded with the points)"
 
 
-
 def compaction_cap(cfg: dict, rho: float, opts, stress, compaction, name: str) -> dict:
     """The compaction cap of a granular part (``--compaction-pressure``, ``--compacted-density``), checked.
 
@@ -1171,6 +1170,7 @@ def compaction_cap(cfg: dict, rho: float, opts, stress, compaction, name: str) -
                         f"{opts.compacted_density:.4g} kg/m3 (p_c = p_c0 (rho_max - rho_0) / (rho_max - rho))")
     return {"pressure": float(opts.compaction_pressure), "density_ref": float(rho),
             "density_max": float(opts.compacted_density)}
+
 
 def _materials(ukeys, part, P, rheo, opts, c_default, W):
     """Body parts with their law (and the deck material model unless KRATOS laws are asked for)."""

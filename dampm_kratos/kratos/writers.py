@@ -23,9 +23,9 @@ from .plan import DeckPlan
 DECK_VERSION = 2
 #: the package name of the processes' copy inside a deck (its folder, on MainKratos.py's sys.path)
 PROCESSES_PACKAGE = "dampm_processes"
-#: per-point state the processes read (128 bytes a point): id, position and velocity (map frame),
+#: per-point state the processes read (136 bytes a point): id, position and velocity (map frame),
 #: mass, volume, material, body part, start stress (map frame, Pa: the converter's geostatic stress), and
-#: the compaction ln(rho_p / rho_0) of a granular point under a compaction cap (0: none; 136 bytes a point)
+#: the compaction ln(rho_p / rho_0) of a granular point under a compaction cap (0: none)
 STATE_DTYPE = np.dtype([("id", "i8"), ("position", "f8", 3), ("velocity", "f8", 3), ("mass", "f8"), ("volume", "f8"),
                         ("material", "i4"), ("part", "i4"), ("stress", "f8", 6), ("compaction", "f8")])
 #: files every deck has (the manifest lists these and whatever else the plan writes under state/)

@@ -258,14 +258,11 @@ def compaction_return(p_trial, density_plastic, bulk, *, pressure, density_ref, 
     p_trial = np.asarray(p_trial, float)
     rho = np.asarray(density_plastic, float)
     a = pressure * (density_max - density_ref)
-    with np.errstate(divide="ignore"):
-        capped = p_trial * (density_max - rho) > a      # p_trial > p_c(rho), and every rho >= rho_max
+    capped = p_trial * (density_max - rho) > a      # p_trial > p_c(rho); never at or beyond rho_max (cap inf)
     p, rho_out = p_trial.copy(), rho.copy()
     if not capped.any():
         return p, rho_out, capped
     pt, r = p_trial[capped], rho[capped]
-    if (r >= density_max).any():
-        raise ValueError("compaction_return: a point at or beyond the compacted density is above its cap")
 
     def g_and_slope(d):
         rd = r * np.exp(d)
@@ -356,7 +353,7 @@ def drucker_prager_update(sig, J, L, dt, *, bulk, shear, A, B, density=1000.0, s
     for c in range(3):
         S[:, c, c] -= p
     q = bulk_viscous_pressure(tr, density=density, wave_speed=wave_speed, size=size, coefficient=bulk_viscosity)
-    if compaction is not None and size is not None:
+    if size is not None and capped.any():
         # a compacting point: the quadratic (von Neumann-Richtmyer) shock viscosity, whose pressure does not
         # scale with the elastic wave speed, in place of the linear one
         c0 = SHOCK_VISCOSITY if shock_viscosity is None else shock_viscosity
