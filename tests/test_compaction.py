@@ -200,6 +200,24 @@ def test_deck_refuses_a_cap_that_cannot_hold(tmp_path, rheology, changes, field,
     assert e.value.field == field and words in str(e.value), str(e.value)
 
 
+def test_deck_refuses_a_compacted_point_above_its_own_cap(tmp_path):
+    """A rebuilt deck's compacted point is checked against the cap of its own density (not the onset): at
+    its cap it is accepted, above it refused (the points were compacted under another cap)."""
+    from dampm_kratos.errors import InputError
+    from dampm_kratos.kratos.deck import DeckOptions, write_deck
+    parts, terrain, wall = _granular_block()
+    opts = dict(cell=0.5, rheology={"model": "coulomb", "mu": 0.4}, end_time=0.1, check_kratos=False,
+                compaction_pressure=5e3, compacted_density=450.0)
+    parts["compaction"][0] = math.log(300.0 / 200.0)
+    cap = float(M.compaction_pressure(300.0, pressure=5e3, density_ref=200.0, density_max=450.0))   # 12.5 kPa
+    parts["stress"][0, :3] = -cap
+    write_deck(parts, terrain, wall, tmp_path / "ok", DeckOptions(**opts))
+    parts["stress"][0, :3] = -1.5 * cap
+    with pytest.raises(InputError) as e:
+        write_deck(parts, terrain, wall, tmp_path / "bad", DeckOptions(**opts))
+    assert e.value.field == "--compacted-density" and "above the cap of their density" in str(e.value)
+
+
 def test_compaction_is_optional_in_points_files_and_carried_by_the_end_state(tmp_path):
     """POINTS3D's compaction is optional: a points file written before it reads as zeros (uncompacted), one
     with it as stored; a KRATOS end state's compaction goes into the next deck's points (coupled runs)."""
